@@ -1,0 +1,31 @@
+# Each target creates .venv and installs what it needs, so on a fresh clone it is the only command needed.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install test lint demo bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	# torch is pinned in the same pip command as everything that depends on it, so pip cannot pick another build.
+	$(BIN)/pip install --progress-bar off -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check src tests
+	OMP_NUM_THREADS=2 $(BIN)/python -m pytest -x -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests
+
+demo: $(STAMP)
+	$(BIN)/driveworld demo --out runs/demo
+
+bench: $(STAMP)
+	$(BIN)/driveworld bench-sim
+
+clean:
+	rm -rf $(VENV) runs

@@ -1,0 +1,1 @@
+"""The embedded, procedurally generated 4D driving world (town, traffic, expert ego, sensors, labels)."""
