@@ -1,0 +1,5 @@
+import sys
+
+from driveworld.cli import main
+
+sys.exit(main())

@@ -1,0 +1,173 @@
+"""The ``driveworld`` command line.
+
+    driveworld sim --preset tiny --scenes 4 --seed 0 --out data/tiny          # nuScenes + Occ3D root
+    driveworld sim --preset tiny --scenes 2 --format openscene --out data/os   # OpenScene-style root
+    driveworld sim --preset tiny --scenes 1 --preview docs/images/preview.png  # a quick look, no export
+    driveworld bench-sim --sizes 128x352 256x704                              # frames/s of the world
+    driveworld demo --out runs/demo
+
+Exit code 0 on success; a user error prints a one-line reason on stderr and exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from driveworld.sim.world import PRESETS, generate_world
+
+
+class UserError(Exception):
+    """A problem with the user's input: reported as one line, no traceback."""
+
+
+def _set_threads(n: int | None) -> None:
+    # Rendering and labelling are torch/numpy vectorised: one pool sized to the cores, never two competing.
+    if n:
+        torch.set_num_threads(n)
+
+
+def _world_config(args: argparse.Namespace):
+    if args.preset not in PRESETS:
+        raise UserError(f"--preset {args.preset!r} is not one of {sorted(PRESETS)}")
+    cfg = PRESETS[args.preset]
+    overrides = {}
+    if args.keyframes is not None:
+        overrides["keyframes"] = args.keyframes
+    if args.size is not None:
+        overrides["image_size"] = _parse_size(args.size)
+    return dataclasses.replace(cfg, **overrides)
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"size {text!r} must look like HEIGHTxWIDTH, e.g. 128x352") from None
+    if h < 16 or w < 16:
+        raise UserError(f"size {text!r} is too small: height and width must be at least 16 pixels")
+    return h, w
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from driveworld.sim.export import export_nuscenes
+    from driveworld.sim.export_openscene import export_openscene
+    from driveworld.sim.preview import save_preview
+
+    cfg = _world_config(args)
+    if args.scenes < 1:
+        raise UserError("--scenes must be at least 1")
+    if args.out is None and args.preview is None:
+        raise UserError("give --out DIR (to export a dataset) and/or --preview PNG")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise UserError(f"{out} exists and is not empty; pass --overwrite to replace it")
+    t0 = time.perf_counter()
+    scenes = []
+    for scene in tqdm(generate_world(cfg, args.scenes, args.seed), total=args.scenes, desc="simulating scenes",
+                      unit="scene", disable=args.quiet):
+        scenes.append(scene)
+    if args.preview:
+        path = save_preview(scenes[0].frames[len(scenes[0].frames) // 2], Path(args.preview))
+        print(f"preview written to {path}")
+    if out is not None:
+        if args.format == "nuscenes":
+            export_nuscenes(scenes, out, version=args.version, overwrite=args.overwrite)
+            print(f"nuScenes-format root written to {out} (version folder: {args.version})")
+        else:
+            export_openscene(scenes, out, overwrite=args.overwrite)
+            print(f"OpenScene-format root written to {out}")
+    n_frames = sum(len(s.frames) for s in scenes)
+    print(f"{len(scenes)} scenes, {n_frames} keyframes in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    """Frames/s of the world (6 cameras + lidar + all labels) at each size; see docs/sim.md."""
+    rows = []
+    for size in args.sizes:
+        h, w = _parse_size(size)
+        cfg = dataclasses.replace(PRESETS[args.preset], image_size=(h, w), keyframes=args.keyframes)
+        t0 = time.perf_counter()
+        scene = next(iter(generate_world(cfg, 1, args.seed)))
+        total = time.perf_counter() - t0
+        rows.append({"size": f"{h}x{w}", "keyframes": len(scene.frames), "seconds": round(total, 2),
+                     "frames_per_s": round(len(scene.frames) / total, 3), "threads": torch.get_num_threads()})
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print("| size | keyframes | seconds | frames/s | torch threads |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['size']} | {r['keyframes']} | {r['seconds']} | {r['frames_per_s']} | {r['threads']} |")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    data = out / "world"
+    sim_args = argparse.Namespace(preset="tiny", scenes=4, seed=args.seed, out=str(data), overwrite=True,
+                                  version="v1.0-trainval", format="nuscenes", keyframes=None, size="128x352",
+                                  preview=str(Path(args.docs) / "images" / "sim_preview.png"), quiet=False)
+    return cmd_sim(sim_args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="driveworld", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("sim", help="generate the embedded 4D driving world and export it",
+                       description="Generate scenes and write a nuScenes (+ Occ3D) or OpenScene root.\n\n"
+                                   "example: driveworld sim --preset tiny --scenes 4 --out data/tiny",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--preset", default="tiny", help=f"world size: {', '.join(PRESETS)}")
+    s.add_argument("--scenes", type=int, default=4)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default=None, help="output root (must be empty or absent unless --overwrite)")
+    s.add_argument("--format", choices=["nuscenes", "openscene"], default="nuscenes")
+    s.add_argument("--version", default="v1.0-trainval", help="nuScenes version folder name")
+    s.add_argument("--keyframes", type=int, default=None, help="keyframes per scene (overrides the preset)")
+    s.add_argument("--size", default=None, help="camera HEIGHTxWIDTH (overrides the preset), e.g. 128x352")
+    s.add_argument("--preview", default=None, help="write a PNG of the six cameras + BEV occupancy here")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_sim)
+
+    b = sub.add_parser("bench-sim", help="frames/s of the world at given camera sizes",
+                       description="example: driveworld bench-sim --sizes 128x352 256x704")
+    b.add_argument("--sizes", nargs="+", default=["128x352", "256x704"])
+    b.add_argument("--preset", default="small")
+    b.add_argument("--keyframes", type=int, default=6)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_sim)
+
+    d = sub.add_parser("demo", help="the README demo: generate a small world and write a preview",
+                       description="example: driveworld demo --out runs/demo")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--docs", default="docs")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _set_threads(args.threads)
+    try:
+        return args.func(args)
+    except (UserError, FileExistsError) as err:
+        print(f"driveworld: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

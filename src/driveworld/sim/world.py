@@ -1,0 +1,268 @@
+"""Generate scenes of the embedded 4D driving world: town -> traffic -> sensors -> labels -> SceneRecord.
+
+A *location* is one town (road network, scenery, ground texture); several scenes share a location, as nuScenes
+scenes share its four maps. Each scene has its own traffic, time of day and sensor-calibration jitter. The
+simulation runs at 10 Hz; keyframes (rendered and labelled) are every 0.5 s (2 Hz), like nuScenes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from driveworld.classes import LIDAR, NUSC_CATEGORY_TO_OCC, OCC
+from driveworld.sim.ego import EgoState, driving_command, ego_state
+from driveworld.sim.geometry import (
+    TEX_NOISE,
+    TEX_VEHICLE,
+    Boxes,
+    Camera,
+    Lighting,
+    SceneGeometry,
+    yaw_to_quaternion,
+)
+from driveworld.sim.labels import (
+    OCC3D_GRID,
+    OPENSCENE_GRID,
+    Actor,
+    camera_rays,
+    ray_mask,
+    visibility_level,
+    visible_fraction,
+    voxelize,
+)
+from driveworld.sim.record import Annotation, CanSample, FrameRecord, SceneRecord
+from driveworld.sim.render import cast_lidar, render_cameras
+from driveworld.sim.rig import EGO_SIZE_LWH, build_rig
+from driveworld.sim.scenery import Palette, StaticActor, build_map_layers, paint_ground, place_static
+from driveworld.sim.town import Town, generate_town
+from driveworld.sim.traffic import Traffic
+
+DT = 0.1
+KEYFRAME_EVERY = 5  # sim steps per keyframe: 2 Hz
+FUTURE_KEYFRAMES = 6  # simulated past the last keyframe, for the 3 s driving command
+ANNOTATION_RANGE = 55.0
+EPOCH_US = 1_533_151_603_547_590  # a nuScenes-era timestamp origin
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Size of a generated world. ``image_size`` is (height, width)."""
+
+    image_size: tuple[int, int] = (128, 352)
+    keyframes: int = 20
+    town_grid: tuple[int, int] = (3, 3)
+    scenes_per_location: int = 3
+    vehicles: int = 40
+    pedestrians: int = 40
+    ground_res: float = 0.1
+    lidar_beams: int = 32
+    lidar_azimuth: int = 1084
+    camera_mask_stride: int = 2
+    warmup_s: float = 6.0
+    val_fraction: float = 0.25
+
+
+PRESETS: dict[str, WorldConfig] = {
+    "tiny": WorldConfig(image_size=(64, 176), keyframes=10, town_grid=(3, 2), vehicles=22, pedestrians=16,
+                        ground_res=0.2, lidar_azimuth=540, camera_mask_stride=2, warmup_s=4.0),
+    "small": WorldConfig(image_size=(128, 352), keyframes=20, town_grid=(3, 3), vehicles=35, pedestrians=35),
+    "medium": WorldConfig(image_size=(256, 704), keyframes=40, town_grid=(4, 4), vehicles=70, pedestrians=70,
+                          camera_mask_stride=4),
+}
+
+
+@dataclass
+class Location:
+    town: Town
+    palette: Palette
+    geometry: SceneGeometry  # static scenery only
+    static_actors: list[StaticActor]
+    layers: object
+    ground_rasters: tuple[np.ndarray, tuple[float, float]]
+
+
+def build_location(name: str, cfg: WorldConfig, rng: np.random.Generator) -> Location:
+    town = generate_town(rng, name, *cfg.town_grid)
+    palette = Palette.sample(rng)
+    layers = build_map_layers(town)
+    ground = paint_ground(town, layers, palette, rng, res=cfg.ground_res)
+    boxes, ells, statics = place_static(town, ground, palette, rng)
+    drivable = (ground.classes == OCC["driveable_surface"]).astype(np.uint8) * 255
+    # nuScenes map rasters are 0.1 m per pixel from global (0, 0); upsample a coarser ground raster to that.
+    rep = max(int(round(ground.res / 0.1)), 1)
+    raster = np.repeat(np.repeat(drivable, rep, 0), rep, 1)
+    return Location(town, palette, SceneGeometry(ground, boxes, ells), statics, layers,
+                    (raster, (ground.x0, ground.y0)))
+
+
+def sample_lighting(rng: np.random.Generator) -> tuple[Lighting, str]:
+    kind = str(rng.choice(["day", "day", "day", "dusk", "overcast"]))
+    az = rng.uniform(0, 2 * np.pi)
+    elev = {"day": rng.uniform(0.5, 1.2), "dusk": rng.uniform(0.08, 0.25), "overcast": rng.uniform(0.6, 1.2)}[kind]
+    sun = np.array([np.cos(az) * np.cos(elev), np.sin(az) * np.cos(elev), np.sin(elev)])
+    if kind == "day":
+        return Lighting(sun, np.array([1.0, 0.97, 0.9]), 0.35), kind
+    if kind == "dusk":
+        return Lighting(sun, np.array([1.0, 0.7, 0.45]), 0.3, np.array([0.95, 0.65, 0.45]),
+                        np.array([0.3, 0.35, 0.6]), 0.85), kind
+    return Lighting(sun, np.array([0.5, 0.5, 0.52]), 0.6, np.array([0.72, 0.74, 0.76]),
+                    np.array([0.6, 0.62, 0.66])), kind
+
+
+def _actors(traffic: Traffic, statics: list[StaticActor]) -> list[Actor]:
+    out = []
+    for v in traffic.vehicles:
+        if v.is_ego:
+            continue
+        xy, yaw = traffic.vehicle_pose(v)
+        vel = v.v * np.array([np.cos(yaw), np.sin(yaw)])
+        cycle = v.category in ("vehicle.bicycle", "vehicle.motorcycle")
+        attr = "cycle.with_rider" if cycle else ("vehicle.moving" if v.v > 0.5 else "vehicle.stopped")
+        out.append(Actor(v.id, v.category, np.r_[xy, v.size[2] / 2], v.size, yaw, vel, attr,
+                         OCC[NUSC_CATEGORY_TO_OCC[v.category]]))
+    for p in traffic.pedestrians:
+        xy, yaw = traffic.pedestrian_pose(p)
+        vel = p.v * np.array([np.cos(yaw), np.sin(yaw)])
+        attr = "pedestrian.moving" if p.v > 0.3 else "pedestrian.standing"
+        out.append(Actor(p.id, "human.pedestrian.adult", np.r_[xy, p.size[2] / 2], p.size, yaw, vel, attr,
+                         OCC["pedestrian"]))
+    base = 100_000
+    for k, s in enumerate(statics):
+        attr = "vehicle.parked" if s.category.startswith("vehicle") else ""
+        out.append(Actor(base + k, s.category, s.center, s.size, s.yaw, np.zeros(2), attr,
+                         OCC[NUSC_CATEGORY_TO_OCC[s.category]]))
+    return out
+
+
+def _actor_boxes(actors: list[Actor], traffic: Traffic, statics: list[StaticActor]) -> Boxes:
+    """Render primitives of annotated actors: one box each, exactly the annotation box."""
+    if not actors:
+        return Boxes.empty()
+    colors = {v.id: v.color for v in traffic.vehicles} | {p.id: p.color for p in traffic.pedestrians}
+    colors |= {100_000 + k: s.color for k, s in enumerate(statics)}
+    tex = [TEX_NOISE if a.category.startswith(("human", "movable")) else TEX_VEHICLE for a in actors]
+    return Boxes(np.array([a.center for a in actors]), np.array([a.size for a in actors]),
+                 np.array([a.yaw for a in actors]), np.array([colors[a.id] for a in actors]),
+                 np.array([a.occ_class for a in actors], np.int64), np.array([a.id for a in actors], np.int64),
+                 np.array(tex, np.int64))
+
+
+def _can(ego: EgoState, utime: int) -> CanSample:
+    yaw = ego.yaw
+    lateral = ego.speed * ego.yaw_rate
+    return CanSample(utime, ego.ego2global[:3, 3].copy(), np.array(yaw_to_quaternion(yaw)),
+                     np.array([ego.speed, 0.0, 0.0]), np.array([ego.accel, lateral, 0.0]),
+                     np.array([0.0, 0.0, ego.yaw_rate]), ego.steering, ego.speed * 3.6)
+
+
+def simulate_scene(loc: Location, cfg: WorldConfig, name: str, location: str, split: str, seed: int,
+                   start_us: int) -> SceneRecord:
+    """Run one scene and render/label its keyframes."""
+    rng = np.random.default_rng(seed)
+    light, tod = sample_lighting(rng)
+    traffic = Traffic(loc.town, rng, DT)
+    ego = _spawn_ego(traffic, rng)
+    focus = traffic.vehicle_pose(ego)[0]
+    traffic.spawn_vehicles(cfg.vehicles, focus)
+    traffic.spawn_pedestrians(cfg.pedestrians, focus)
+    for _ in range(int(cfg.warmup_s / DT)):
+        traffic.step()
+    h, w = cfg.image_size
+    calib = build_rig(w, h, rng)
+    cams_calib = [c for c in calib if c.modality == "camera"]
+    lidar_calib = next(c for c in calib if c.channel == LIDAR)
+
+    total = cfg.keyframes + FUTURE_KEYFRAMES
+    steps: list[tuple[EgoState, list[Actor] | None, int]] = []
+    can = []
+    for k in range(total * KEYFRAME_EVERY):
+        utime = start_us + int(round(k * DT * 1e6))
+        state = ego_state(traffic, ego)
+        if k % KEYFRAME_EVERY == 0:
+            keep = k // KEYFRAME_EVERY < cfg.keyframes
+            steps.append((state, _actors(traffic, loc.static_actors) if keep else None, utime))
+        if k < cfg.keyframes * KEYFRAME_EVERY:
+            can.append(_can(state, utime))
+        traffic.step()
+
+    frames = []
+    for i in range(cfg.keyframes):
+        state, actors, utime = steps[i]
+        future = np.array([steps[j][0].ego2global[:2, 3] for j in range(i + 1, i + 1 + FUTURE_KEYFRAMES)])
+        frames.append(_keyframe(loc, cfg, state, actors, utime, light, cams_calib, lidar_calib, future, traffic))
+    return SceneRecord(name=name, description=f"{tod}, {len(loc.town.edges)} roads, seed {seed}",
+                       location=location, split=split, calibration=calib, frames=frames, can=can,
+                       map_layers=loc.layers, map_raster=loc.ground_rasters[0], map_origin=loc.ground_rasters[1],
+                       meta={"seed": seed, "time_of_day": tod})
+
+
+def _spawn_ego(traffic: Traffic, rng: np.random.Generator):
+    lanes = [ln for ln in traffic.town.lanes if ln.edge >= 0 and ln.length > 30]
+    for _ in range(200):
+        lane = lanes[rng.integers(len(lanes))]
+        s = float(rng.uniform(10.0, lane.length - 15.0))
+        if traffic.free_spot(lane, s, 14.0):
+            return traffic.add_vehicle("vehicle.car", lane.id, s, size=np.array(EGO_SIZE_LWH),
+                                       v0=traffic.town.speed_limit, is_ego=True)
+    raise RuntimeError("could not place the ego vehicle: the town is too crowded for its traffic settings")
+
+
+def _keyframe(loc: Location, cfg: WorldConfig, ego: EgoState, actors: list[Actor], utime: int, light: Lighting,
+              cams_calib, lidar_calib, future_xy: np.ndarray, traffic: Traffic) -> FrameRecord:
+    e2g = ego.ego2global
+    near = [a for a in actors if np.linalg.norm(a.center[:2] - e2g[:2, 3]) < 80.0]
+    geom = SceneGeometry(loc.geometry.ground, Boxes.concat([loc.geometry.boxes, _actor_boxes(
+        near, traffic, loc.static_actors)]), loc.geometry.ellipsoids)
+    cameras = [Camera(c.channel, c.intrinsic, e2g @ c.sensor2ego, c.width, c.height) for c in cams_calib]
+    r = render_cameras(geom, cameras, light)
+    lidar2global = e2g @ lidar_calib.sensor2ego
+    scan = cast_lidar(geom, lidar2global, n_beams=cfg.lidar_beams, n_azimuth=cfg.lidar_azimuth)
+
+    scenery = loc.geometry
+    sem, flow = voxelize(OCC3D_GRID, e2g, scenery.ground, scenery.boxes, scenery.ellipsoids, near)
+    mask_lidar = ray_mask(OCC3D_GRID, e2g, scan.origins_global, scan.hits_global)
+    origins, ends = zip(*[camera_rays(r["depth"][k], c.intrinsic, c.cam2global, cfg.camera_mask_stride, 60.0)
+                          for k, c in enumerate(cameras)], strict=True)
+    mask_camera = ray_mask(OCC3D_GRID, e2g, np.concatenate(origins), np.concatenate(ends))
+    os_sem, os_flow = voxelize(OPENSCENE_GRID, e2g, scenery.ground, scenery.boxes, scenery.ellipsoids, near)
+
+    annotations = []
+    counts = np.bincount(scan.inst[scan.inst >= 0], minlength=1) if len(scan.inst) else np.zeros(1, int)
+    for a in near:
+        if np.linalg.norm(a.center[:2] - e2g[:2, 3]) > ANNOTATION_RANGE:
+            continue
+        n_pts = int(counts[a.id]) if a.id < len(counts) else 0
+        frac = visible_fraction(a, cameras, r["instance"])
+        if n_pts == 0 and frac == 0.0:
+            continue  # nuScenes keeps only boxes that some sensor saw
+        annotations.append(Annotation(a.id, a.category, a.center.copy(), a.size[[1, 0, 2]].copy(), a.yaw,
+                                      a.velocity.copy(), a.attribute, n_pts, visibility_level(frac)))
+    return FrameRecord(
+        timestamp_us=utime, ego2global=e2g, images={c.name: r["rgb"][k] for k, c in enumerate(cameras)},
+        lidar=scan.points, annotations=annotations, occ_semantics=sem, mask_lidar=mask_lidar,
+        mask_camera=mask_camera, flow=flow.astype(np.float16), action=np.array([ego.speed, ego.steering]),
+        command=driving_command(e2g, future_xy),
+        depth={c.name: r["depth"][k] for k, c in enumerate(cameras)},
+        semantic={c.name: r["semantic"][k] for k, c in enumerate(cameras)},
+        openscene={"semantics": os_sem, "flow": os_flow.astype(np.float16)},
+    )
+
+
+def generate_world(cfg: WorldConfig, n_scenes: int, seed: int) -> Iterator[SceneRecord]:
+    """Yield ``n_scenes`` scenes (one at a time, to bound memory). Locations are shared by consecutive scenes."""
+    locations: dict[int, Location] = {}
+    n_val = int(round(n_scenes * cfg.val_fraction)) if n_scenes > 1 else 0
+    for i in range(n_scenes):
+        loc_id = i // cfg.scenes_per_location
+        if loc_id not in locations:
+            locations.clear()  # one location in memory at a time
+            locations[loc_id] = build_location(f"town-{loc_id:02d}", cfg, np.random.default_rng([seed, loc_id]))
+        split = "val" if i >= n_scenes - n_val else "train"
+        yield simulate_scene(locations[loc_id], cfg, f"scene-{i + 1:04d}", f"town-{loc_id:02d}", split,
+                             seed=int(np.random.default_rng([seed, 1000 + i]).integers(2**31)),
+                             start_us=EPOCH_US + i * 100_000_000)
+
+
