@@ -1,0 +1,212 @@
+"""nuScenes 3D detection metrics (mAP, NDS, mATE, mASE, mAOE, mAVE, mAAE) computed by the devkit itself.
+
+Source: nuScenes devkit 1.2.0, ``nuscenes.eval.detection`` (Caesar et al., "nuScenes", CVPR 2020), config
+``detection_cvpr_2019``. The official entry point ``DetectionEval`` needs a ``NuScenes`` database and a result
+JSON; everything it does with them is reproduced here from arrays in the ego frame, and the metric itself is
+the devkit's own ``DetectionEval.evaluate`` (which calls ``accumulate``, ``calc_ap``, ``calc_tp`` and fills
+``DetectionMetrics``):
+
+* ``add_center_dist`` sets ``ego_translation`` = box centre - ego position. Our boxes are already in the ego
+  frame, so ``ego_translation`` is the box centre itself.
+* ``filter_eval_boxes`` keeps a box iff ``box.ego_dist < class_range[class]`` (xy distance to the ego origin,
+  strict inequality), then drops GT boxes with ``num_pts == 0`` and bicycles/motorcycles inside bike racks.
+  Only the distance filter applies to our data (no point counts, no bike-rack annotations; ``num_pts``
+  stays at the devkit default -1, which the point filter keeps); :func:`filter_by_class_range` applies it
+  exactly.
+* ``load_prediction`` rejects samples with more than ``max_boxes_per_sample`` (500) predictions and the
+  evaluation asserts that GT and predictions cover the same sample tokens; both checks are kept.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+from nuscenes.eval.common.config import config_factory
+from nuscenes.eval.common.data_classes import EvalBoxes
+from nuscenes.eval.detection.data_classes import DetectionBox, DetectionConfig
+from nuscenes.eval.detection.evaluate import DetectionEval
+
+from driveworld.classes import NUSC_DETECTION_CLASSES
+from driveworld.eval._utils import as_numpy
+
+DETECTION_CONFIG = "detection_cvpr_2019"
+
+# mmdetection3d's NuScenesDataset.DefaultAttribute: the attribute of a class when nothing else is known.
+DEFAULT_ATTRIBUTE: dict[str, str] = {
+    "car": "vehicle.parked",
+    "pedestrian": "pedestrian.moving",
+    "trailer": "vehicle.parked",
+    "truck": "vehicle.parked",
+    "bus": "vehicle.moving",
+    "motorcycle": "cycle.without_rider",
+    "construction_vehicle": "vehicle.parked",
+    "bicycle": "cycle.without_rider",
+    "barrier": "",
+    "traffic_cone": "",
+}
+_MOVING_SPEED = 0.2  # m/s, mmdetection3d's moving / static threshold for attributes
+
+
+@dataclass
+class BoxSet:
+    """The boxes of one sample (one keyframe), GT or predicted, in that sample's ego frame.
+
+    boxes: (M, 9) float, the ``keys.BOXES`` layout x, y, z, w, l, h, yaw, vx, vy (metres, rad, m/s); padding
+        rows must be sliced off (``boxes[:box_count]``).
+    labels: (M,) int index into ``NUSC_DETECTION_CLASSES``.
+    scores: (M,) float confidences; required for predictions, ignored for GT.
+    track_ids: (M,) int track ids; required for tracking, ignored for detection.
+    attributes: M nuScenes attribute names ('' for none); when omitted each box gets
+        :func:`default_attribute` of its class and velocity.
+    Torch tensors are accepted and converted.
+    """
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray | None = None
+    track_ids: np.ndarray | None = None
+    attributes: Sequence[str] | None = None
+
+    def __post_init__(self) -> None:
+        self.boxes = as_numpy(self.boxes, np.float64).reshape(-1, 9)
+        self.labels = as_numpy(self.labels, np.int64).reshape(-1)
+        m = len(self.boxes)
+        if len(self.labels) != m:
+            raise ValueError(f"{m} boxes but {len(self.labels)} labels")
+        if m and (self.labels.min() < 0 or self.labels.max() >= len(NUSC_DETECTION_CLASSES)):
+            raise ValueError("labels must index NUSC_DETECTION_CLASSES (slice off -1 padding first)")
+        if self.scores is not None:
+            self.scores = as_numpy(self.scores, np.float64).reshape(-1)
+            if len(self.scores) != m:
+                raise ValueError(f"{m} boxes but {len(self.scores)} scores")
+        if self.track_ids is not None:
+            self.track_ids = as_numpy(self.track_ids, np.int64).reshape(-1)
+            if len(self.track_ids) != m:
+                raise ValueError(f"{m} boxes but {len(self.track_ids)} track ids")
+        if self.attributes is not None and len(self.attributes) != m:
+            raise ValueError(f"{m} boxes but {len(self.attributes)} attributes")
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def names(self) -> list[str]:
+        """Class name of each box."""
+        return [NUSC_DETECTION_CLASSES[i] for i in self.labels]
+
+
+def default_attribute(name: str, velocity: tuple[float, float]) -> str:
+    """Attribute of a box from its class and speed, as mmdetection3d writes nuScenes results.
+
+    Source: mmdetection3d ``NuScenesDataset._format_bbox``: moving (> 0.2 m/s) vehicles are
+    'vehicle.moving', moving cycles 'cycle.with_rider'; static pedestrians 'pedestrian.standing', static buses
+    'vehicle.stopped'; otherwise ``DEFAULT_ATTRIBUTE``. A NaN velocity counts as static.
+    """
+    if math.hypot(*velocity) > _MOVING_SPEED:
+        if name in ("car", "construction_vehicle", "bus", "truck", "trailer"):
+            return "vehicle.moving"
+        if name in ("bicycle", "motorcycle"):
+            return "cycle.with_rider"
+    else:
+        if name == "pedestrian":
+            return "pedestrian.standing"
+        if name == "bus":
+            return "vehicle.stopped"
+    return DEFAULT_ATTRIBUTE[name]
+
+
+def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(w, x, y, z) quaternion of a rotation by ``yaw`` about z, the devkit's ``rotation`` format."""
+    return (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+
+
+def to_detection_boxes(sample_token: str, frame: BoxSet, is_prediction: bool) -> list[DetectionBox]:
+    """Devkit ``DetectionBox`` objects of one sample; ``ego_translation`` is the box centre (ego frame)."""
+    if is_prediction and frame.scores is None:
+        raise ValueError(f"sample {sample_token}: predictions need scores")
+    if len(frame) and np.any(frame.boxes[:, 3:6] <= 0):
+        raise ValueError(f"sample {sample_token}: box sizes must be > 0 (the devkit's scale IoU asserts it)")
+    out = []
+    for i, name in enumerate(frame.names()):
+        x, y, z, w, length, h, yaw, vx, vy = (float(v) for v in frame.boxes[i])
+        attribute = frame.attributes[i] if frame.attributes is not None else default_attribute(name, (vx, vy))
+        out.append(
+            DetectionBox(
+                sample_token=sample_token,
+                translation=(x, y, z),
+                size=(w, length, h),
+                rotation=yaw_to_quaternion(yaw),
+                velocity=(vx, vy),
+                ego_translation=(x, y, z),
+                detection_name=name,
+                detection_score=float(frame.scores[i]) if is_prediction else -1.0,
+                attribute_name=attribute,
+            )
+        )
+    return out
+
+
+def filter_by_class_range(eval_boxes: EvalBoxes, class_range: Mapping[str, float]) -> EvalBoxes:
+    """Keep boxes with ``ego_dist < class_range[class]``, the distance step of the devkit's filter_eval_boxes.
+
+    Works for ``DetectionBox`` (``detection_name``) and ``TrackingBox`` (``tracking_name``).
+    """
+    out = EvalBoxes()
+    for token in eval_boxes.sample_tokens:
+        kept = []
+        for box in eval_boxes[token]:
+            name = box.detection_name if isinstance(box, DetectionBox) else box.tracking_name
+            if box.ego_dist < class_range[name]:
+                kept.append(box)
+        out.add_boxes(token, kept)
+    return out
+
+
+def build_eval_boxes(frames: Mapping[str, BoxSet], cfg: DetectionConfig, is_prediction: bool) -> EvalBoxes:
+    """``EvalBoxes`` of all samples, range-filtered as ``DetectionEval.__init__`` does (every token kept)."""
+    eval_boxes = EvalBoxes()
+    for token, frame in frames.items():
+        if is_prediction and len(frame) > cfg.max_boxes_per_sample:
+            raise ValueError(f"sample {token}: more than {cfg.max_boxes_per_sample} predictions")
+        eval_boxes.add_boxes(token, to_detection_boxes(token, frame, is_prediction))
+    return filter_by_class_range(eval_boxes, cfg.class_range)
+
+
+def evaluate_detection(
+    gt: Mapping[str, BoxSet], pred: Mapping[str, BoxSet], config_name: str = DETECTION_CONFIG
+) -> dict[str, float]:
+    """nuScenes detection metrics of predictions against GT, by the devkit's own algorithm.
+
+    gt / pred: sample token -> :class:`BoxSet` (pred with scores); both must hold the same tokens (a sample
+        without predictions is an empty ``BoxSet``).
+    Returns ``mAP``, ``NDS``, ``mATE`` (m), ``mASE`` (1 - IoU), ``mAOE`` (rad), ``mAVE`` (m/s), ``mAAE``
+    (1 - acc) and ``AP_<class>`` for the 10 detection classes; fractions, not percentages. Classes absent from
+    the GT get AP 0 and TP errors 1, exactly as the devkit scores them.
+    """
+    if set(gt) != set(pred):
+        raise ValueError("GT and predictions must cover the same sample tokens")
+    cfg = config_factory(config_name)
+    state = SimpleNamespace(
+        cfg=cfg,
+        gt_boxes=build_eval_boxes(gt, cfg, is_prediction=False),
+        pred_boxes=build_eval_boxes(pred, cfg, is_prediction=True),
+        verbose=False,
+    )
+    # DetectionEval.__init__ needs a NuScenes database and a result file; its evaluate() only reads the four
+    # attributes above, so it runs unchanged on this stand-in: accumulate, calc_ap, calc_tp, DetectionMetrics.
+    metrics, _ = DetectionEval.evaluate(state)
+    errors = metrics.tp_errors
+    out = {
+        "mAP": float(metrics.mean_ap),
+        "NDS": float(metrics.nd_score),
+        "mATE": errors["trans_err"],
+        "mASE": errors["scale_err"],
+        "mAOE": errors["orient_err"],
+        "mAVE": errors["vel_err"],
+        "mAAE": errors["attr_err"],
+    }
+    out.update({f"AP_{name}": float(ap) for name, ap in metrics.mean_dist_aps.items()})
+    return out
