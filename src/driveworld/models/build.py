@@ -1,0 +1,206 @@
+"""World-model configuration, presets and builders.
+
+``WorldModelConfig`` is a small tree of dataclasses; ``build_world_model`` / ``build_occ_pretrain_model``
+turn it into explicit keyword arguments, so no model class ever sees the config. Ablation switches follow
+paper Tab. 1: ``latent="rssm"`` (row 2) is a 1D latent alone and requires ``ssp = dmb = mln = False``; the
+MSSM rows add ``ssp``, then ``dmb``, then ``mln``; ``task_prompt`` is the last column.
+
+Presets (``preset(name)``): ``debug`` for tests (a training step well under a second), ``cpu`` for the
+2-core demo, ``paper`` for the published setting (ResNet101-DCN, BEV 200 x 200, occupancy 200 x 200 x 16,
+T = L = 4). The occupancy grid is whatever ``occ_size`` says; the data pipeline resamples Occ3D's
+200 x 200 x 16 labels to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from driveworld.classes import NUM_OCC_CLASSES
+from driveworld.losses import LossConfig
+from driveworld.models.backbone import ResNetBackbone, load_backbone_weights
+from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
+from driveworld.models.encoder import BEVEncoder
+from driveworld.models.memory import VelocityHead
+from driveworld.models.mssm import MSSM, StaticScenePropagation
+from driveworld.models.neck import FPNNeck
+from driveworld.models.occ_pretrain import OccupancyPretrainModel
+from driveworld.models.prompt import TaskPrompt
+from driveworld.models.view_transform import BEVGrid, LiftSplatShoot, SpatialCrossAttention
+from driveworld.models.world_model import DriveWorld
+
+
+@dataclass
+class EncoderConfig:
+    """Backbone + neck + view transform. ``weights``: a torchvision-format ResNet state dict file."""
+
+    depth: int = 18
+    base_width: int = 64
+    dcn: bool = False  # DCNv2 in stages 3 and 4, as BEVFormer's ResNet101-DCN
+    weights: str | None = None
+    channels: int = 64  # C of the neck output and of the BEV features
+    stride: int = 16  # neck output stride
+    view_transform: Literal["lss", "bevformer"] = "lss"
+    depth_bins: tuple[float, float, float] = (1.0, 45.0, 1.0)  # LSS (start, stop, step) metres
+    sca_heights: int = 4  # BEVFormer reference points per pillar
+    sca_points: int = 4  # sampling points per reference point
+    sca_layers: int = 1
+
+
+@dataclass
+class MSSMConfig:
+    embed_dim: int = 512  # x_t in R^512 (Sec. 3.1)
+    hidden_dim: int = 512
+    state_dim: int = 64
+    min_std: float = 0.1
+    memory_size: int = 8  # DMB FIFO length
+    memory_heads: int = 4
+    num_objects: int = 16  # K objects whose velocities the MLN reads
+
+
+@dataclass
+class DecoderConfig:
+    channels: int = 64  # width of m's and the prompt's AdaIN generators
+    upsamples: int = 3
+    occ_channels: int = 16  # C' per height in l
+    policy_hidden: int = 256
+    flow: bool = True  # occupancy-flow output; trained only on samples with HAS_FLOW
+
+
+@dataclass
+class WorldModelConfig:
+    """The model and the temporal window it needs: the dataset builds clips of ``observe_steps`` (T)
+    frames with images and ``imagine_steps`` (L) future frames of labels, ``num_cameras`` images of
+    ``image_size`` (H, W) each, occupancy labels of ``occ_size`` (X, Y, Z) over ``grid``'s extent."""
+
+    observe_steps: int = 4
+    imagine_steps: int = 4
+    num_cameras: int = 6
+    image_size: tuple[int, int] = (64, 176)
+    grid: BEVGrid = field(default_factory=lambda: BEVGrid(nx=50, ny=50))
+    occ_size: tuple[int, int, int] = (100, 100, 8)
+    num_classes: int = NUM_OCC_CLASSES
+    latent: Literal["mssm", "rssm"] = "mssm"
+    ssp: bool = True
+    dmb: bool = True
+    mln: bool = True
+    task_prompt: bool = True
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    mssm: MSSMConfig = field(default_factory=MSSMConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.latent not in ("mssm", "rssm"):
+            raise ValueError(f"latent must be 'mssm' or 'rssm', got {self.latent!r}")
+        if self.latent == "rssm" and (self.ssp or self.dmb or self.mln):
+            raise ValueError("latent='rssm' is the 1D-latent baseline of Tab. 1 (row 2): also set ssp=False, "
+                             "dmb=False, mln=False")
+        if self.encoder.view_transform not in ("lss", "bevformer"):
+            raise ValueError(f"encoder.view_transform must be 'lss' or 'bevformer', "
+                             f"got {self.encoder.view_transform!r}")
+        if self.encoder.stride not in (4, 8, 16, 32):
+            raise ValueError(f"encoder.stride must be a ResNet stage stride (4, 8, 16, 32), got "
+                             f"{self.encoder.stride}")
+        if self.mln and self.mssm.num_objects > self.grid.nx * self.grid.ny:
+            raise ValueError(f"mssm.num_objects={self.mssm.num_objects} exceeds the "
+                             f"{self.grid.ny}x{self.grid.nx} BEV cells it is picked from")
+        if self.observe_steps < 1 or self.imagine_steps < 0:
+            raise ValueError("observe_steps must be >= 1 and imagine_steps >= 0")
+
+
+def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
+    stages = [s for s, stride in zip((1, 2, 3, 4), (4, 8, 16, 32), strict=True) if stride >= cfg.stride]
+    backbone = ResNetBackbone(cfg.depth, cfg.base_width, dcn_stages=(3, 4) if cfg.dcn else (),
+                              out_stages=stages)
+    if cfg.weights:
+        load_backbone_weights(backbone, cfg.weights)
+    neck = FPNNeck(backbone.out_channels, backbone.out_strides, cfg.channels, cfg.stride)
+    if cfg.view_transform == "lss":
+        view = LiftSplatShoot(cfg.channels, cfg.channels, grid, cfg.depth_bins)
+    else:
+        view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers)
+    return BEVEncoder(backbone, neck, view, cfg.stride)
+
+
+def _build_prompt(cfg: WorldModelConfig) -> TaskPrompt | None:
+    if not cfg.task_prompt:
+        return None
+    return TaskPrompt(cfg.encoder.channels, (cfg.grid.ny, cfg.grid.nx), cfg.decoder.channels,
+                      cfg.decoder.upsamples)
+
+
+def _build_occupancy_head(cfg: WorldModelConfig) -> OccupancyHead:
+    return OccupancyHead(cfg.encoder.channels, cfg.occ_size, cfg.num_classes, cfg.decoder.occ_channels,
+                         cfg.decoder.flow)
+
+
+def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
+    c, bev_hw = cfg.encoder.channels, (cfg.grid.ny, cfg.grid.nx)
+    m = cfg.mssm
+    mssm = MSSM(c, bev_hw, embed_dim=m.embed_dim, hidden_dim=m.hidden_dim, state_dim=m.state_dim,
+                min_std=m.min_std, dmb=cfg.dmb, memory_size=m.memory_size, memory_heads=m.memory_heads,
+                mln=cfg.mln, num_objects=m.num_objects)
+    return DriveWorld(
+        encoder=build_encoder(cfg.encoder, cfg.grid),
+        mssm=mssm,
+        state_decoder=AdaINBEVGenerator(mssm.feature_dim, cfg.decoder.channels, c, bev_hw,
+                                        cfg.decoder.upsamples),
+        occupancy_head=_build_occupancy_head(cfg),
+        policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
+        grid=cfg.grid,
+        loss=cfg.loss,
+        ssp=StaticScenePropagation(c) if cfg.ssp else None,
+        velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
+        prompt=_build_prompt(cfg),
+        seed=cfg.seed,
+    )
+
+
+def build_occ_pretrain_model(cfg: WorldModelConfig) -> OccupancyPretrainModel:
+    """The single-frame occupancy baseline on the same encoder, decoder and prompt settings."""
+    return OccupancyPretrainModel(build_encoder(cfg.encoder, cfg.grid), _build_occupancy_head(cfg), cfg.loss,
+                                  _build_prompt(cfg))
+
+
+def debug() -> WorldModelConfig:
+    """Tests: 2 cameras of 32 x 88, ResNet-18 at 1/4 width, BEV and occupancy 25 x 25 (x 4), T = L = 2."""
+    return WorldModelConfig(
+        observe_steps=2, imagine_steps=2, num_cameras=2, image_size=(32, 88),
+        grid=BEVGrid(nx=25, ny=25), occ_size=(25, 25, 4),
+        encoder=EncoderConfig(depth=18, base_width=16, channels=32, stride=8, depth_bins=(1.0, 41.0, 2.5)),
+        mssm=MSSMConfig(embed_dim=64, hidden_dim=64, state_dim=16, memory_size=4, memory_heads=2,
+                        num_objects=4),
+        decoder=DecoderConfig(channels=32, upsamples=2, occ_channels=8, policy_hidden=64),
+    )
+
+
+def cpu() -> WorldModelConfig:
+    """README demo on 2 cores: 6 cameras of 64 x 176, ResNet-18, BEV 50 x 50, occupancy 100 x 100 x 8."""
+    return WorldModelConfig(
+        encoder=EncoderConfig(depth=18, channels=64, stride=16),
+        mssm=MSSMConfig(embed_dim=512, hidden_dim=256, state_dim=64),
+    )
+
+
+def paper() -> WorldModelConfig:
+    """Paper Sec. 4.1: ResNet101-DCN, BEV 200 x 200, occupancy 200 x 200 x 16, T = L = 4. The view transform
+    is BEVFormer's spatial cross-attention because the pre-trained encoder is fine-tuned inside BEVFormer
+    and UniAD."""
+    return WorldModelConfig(
+        image_size=(900, 1600), grid=BEVGrid(nx=200, ny=200), occ_size=(200, 200, 16),
+        encoder=EncoderConfig(depth=101, dcn=True, channels=256, stride=16, view_transform="bevformer",
+                              sca_heights=4, sca_points=8),
+        mssm=MSSMConfig(embed_dim=512, hidden_dim=512, state_dim=64, memory_size=8, num_objects=32),
+        decoder=DecoderConfig(channels=128, upsamples=4, occ_channels=16, policy_hidden=256),
+    )
+
+
+PRESETS = {"debug": debug, "cpu": cpu, "paper": paper}
+
+
+def preset(name: str) -> WorldModelConfig:
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[name]()

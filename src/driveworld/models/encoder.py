@@ -1,0 +1,38 @@
+"""BEV representation model b_t ~ q(b_t | o_t) (supplementary Eq. 4): backbone -> neck -> view transform.
+
+This is the part of DriveWorld that pre-training produces for the downstream tasks (paper Sec. 3.5).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from driveworld.models.view_transform import scale_intrinsics
+
+
+class BEVEncoder(nn.Module):
+    """Multi-camera images -> BEV features.
+
+    Args:
+        backbone: images (B * N, 3, H, W) -> list of multi-scale features.
+        neck: that list -> (B * N, C, H / stride, W / stride).
+        view_transform: (B, N, C, h, w) features, feature-scale intrinsics, cam2ego -> (B, C, Y, X).
+        stride: the neck's output stride, used to scale the intrinsics.
+
+    forward: images (B, N, 3, H, W), intrinsics (B, N, 3, 3) for those images, cam2ego (B, N, 4, 4)
+    -> (B, C, Y, X).
+    """
+
+    def __init__(self, backbone: nn.Module, neck: nn.Module, view_transform: nn.Module, stride: int) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.neck = neck
+        self.view_transform = view_transform
+        self.stride = stride
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+        b, n = images.shape[:2]
+        feats = self.neck(self.backbone(images.flatten(0, 1)))
+        feats = feats.view(b, n, *feats.shape[1:])
+        return self.view_transform(feats, scale_intrinsics(intrinsics, self.stride), cam2ego)

@@ -1,0 +1,283 @@
+"""2D -> 3D view transforms: multi-camera features -> BEV features b_t (paper Sec. 3, "View Transform").
+
+Two options, as the paper allows either "Transformers [DETR3D/BEVFormer] or LSS techniques":
+
+* ``LiftSplatShoot`` (default, Philion & Fidler 2020): a categorical depth distribution over D bins times
+  context features per pixel, lifted to a frustum, moved to the ego frame with the intrinsics and cam2ego,
+  and sum-pooled into BEV pillars. Pooling follows BEVPoolv2: the frustum -> pillar assignment depends on the
+  cameras only, so it is precomputed as flat indices sorted by pillar and reused while the rig repeats;
+  the feature work is then one gather and one ``index_add``.
+* ``SpatialCrossAttention`` (BEVFormer, Li et al. 2022): learned BEV queries; each pillar carries reference
+  points at several heights, projected into every camera; features are sampled bilinearly around them with
+  learned offsets and attention weights and averaged over the cameras that see the pillar.
+
+Conventions: ego frame x forward, y left, z up; cameras in OpenCV axes. Both modules take camera features
+(B, N, C, h, w) with intrinsics already scaled to that feature map (``scale_intrinsics``) and return BEV
+(B, C, Y, X), where cell (iy, ix) has its centre at x = x0 + (ix + 0.5) dx, y = y0 + (iy + 0.5) dy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class BEVGrid:
+    """Metric extent of the BEV grid; the default is Occ3D-nuScenes' [-40, 40]^2 x [-1, 5.4] m."""
+
+    x_range: tuple[float, float] = (-40.0, 40.0)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    z_range: tuple[float, float] = (-1.0, 5.4)
+    nx: int = 200
+    ny: int = 200
+
+    @property
+    def dx(self) -> float:
+        return (self.x_range[1] - self.x_range[0]) / self.nx
+
+    @property
+    def dy(self) -> float:
+        return (self.y_range[1] - self.y_range[0]) / self.ny
+
+    def cell_centres(self, device: torch.device | None = None) -> torch.Tensor:
+        """(ny, nx, 2) metric (x, y) of every cell centre."""
+        x = self.x_range[0] + (torch.arange(self.nx, device=device) + 0.5) * self.dx
+        y = self.y_range[0] + (torch.arange(self.ny, device=device) + 0.5) * self.dy
+        return torch.stack(torch.meshgrid(x, y, indexing="xy"), dim=-1)
+
+
+def scale_intrinsics(intrinsics: torch.Tensor, stride: int) -> torch.Tensor:
+    """Intrinsics (..., 3, 3) for a feature map at ``stride``, pixel centres at integer coordinates.
+
+    Feature pixel i summarises image pixels [i * stride, (i + 1) * stride), whose centre is at image
+    coordinate i * stride + (stride - 1) / 2.
+    """
+    k = intrinsics.clone()
+    k[..., :2, :2] = k[..., :2, :2] / stride
+    k[..., :2, 2] = (k[..., :2, 2] - (stride - 1) / 2) / stride
+    return k
+
+
+class _GeometryCache:
+    """Single-entry cache keyed on the exact camera tensors: a fixed rig skips the geometry, augmented
+    batches (new intrinsics every step) recompute it. Geometry is always computed in float32, no autocast."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._value: object = None
+
+    def get(self, intrinsics: torch.Tensor, cam2ego: torch.Tensor, hw: tuple[int, int],
+            compute: Callable[[torch.Tensor, torch.Tensor, tuple[int, int]], object]) -> object:
+        meta = (hw, intrinsics.device, intrinsics.shape, cam2ego.shape)
+        if (self._key is not None and self._key[0] == meta and torch.equal(self._key[1], intrinsics)
+                and torch.equal(self._key[2], cam2ego)):
+            return self._value
+        with torch.no_grad(), torch.autocast(intrinsics.device.type, enabled=False):
+            self._value = compute(intrinsics.float(), cam2ego.float(), hw)
+        self._key = (meta, intrinsics.detach().clone(), cam2ego.detach().clone())
+        return self._value
+
+
+def frustum_points(
+    intrinsics: torch.Tensor, cam2ego: torch.Tensor, hw: tuple[int, int], depths: torch.Tensor
+) -> torch.Tensor:
+    """Ego-frame points of the camera frustum.
+
+    intrinsics (B, N, 3, 3) at feature scale, cam2ego (B, N, 4, 4), depths (D,) metres along the optical
+    axis -> (B, N, D, h, w, 3) with point (d, v, u) at pixel (u, v) and depth depths[d].
+    """
+    h, w = hw
+    v, u = torch.meshgrid(torch.arange(h, device=depths.device, dtype=depths.dtype),
+                          torch.arange(w, device=depths.device, dtype=depths.dtype), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (h, w, 3)
+    rays = torch.einsum("bnij,hwj->bnhwi", torch.linalg.inv(intrinsics), pix)
+    cam = rays[:, :, None] * depths[:, None, None, None]  # (B, N, D, h, w, 3)
+    ego = torch.einsum("bnij,bndhwj->bndhwi", cam2ego[..., :3, :3], cam)
+    return ego + cam2ego[..., :3, 3][:, :, None, None, None]
+
+
+@dataclass
+class PoolGeometry:
+    """Frustum -> pillar assignment for ``bev_pool``: P in-range points sorted by pillar.
+
+    ranks: (P,) flat pillar index b * Y * X + iy * X + ix; point_index: (P,) flat index into (B, N, D, h, w).
+    """
+
+    ranks: torch.Tensor
+    point_index: torch.Tensor
+
+
+def pool_geometry(points: torch.Tensor, grid: BEVGrid) -> PoolGeometry:
+    """(B, N, D, h, w, 3) ego points -> the pillars they fall in (points outside the grid are dropped)."""
+    b = points.shape[0]
+    flat = points.reshape(b, -1, 3)
+    ix = torch.floor((flat[..., 0] - grid.x_range[0]) / grid.dx).long()
+    iy = torch.floor((flat[..., 1] - grid.y_range[0]) / grid.dy).long()
+    z = flat[..., 2]
+    valid = ((ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)
+             & (z >= grid.z_range[0]) & (z < grid.z_range[1]))
+    batch = torch.arange(b, device=points.device)[:, None].expand_as(ix)
+    ranks = (batch * grid.ny + iy) * grid.nx + ix
+    point_index = torch.arange(valid.numel(), device=points.device)[valid.reshape(-1)]
+    ranks, order = ranks[valid].sort(stable=True)
+    return PoolGeometry(ranks=ranks, point_index=point_index[order])
+
+
+def bev_pool(depth: torch.Tensor, context: torch.Tensor, geometry: PoolGeometry,
+             grid: BEVGrid) -> torch.Tensor:
+    """Sum-pool depth x context into pillars.
+
+    depth (B, N, D, h, w) probabilities, context (B, N, C, h, w) -> (B, C, Y, X). Accumulates in float32.
+    """
+    b, n, d, h, w = depth.shape
+    c = context.shape[2]
+    p = geometry.point_index
+    pixel = torch.div(p, d * h * w, rounding_mode="floor") * (h * w) + p % (h * w)
+    ctx = context.permute(0, 1, 3, 4, 2).reshape(-1, c)
+    src = depth.reshape(-1)[p, None].float() * ctx[pixel].float()
+    bev = src.new_zeros(b * grid.ny * grid.nx, c).index_add_(0, geometry.ranks, src)
+    return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
+
+
+class LiftSplatShoot(nn.Module):
+    """LSS view transform: (B, N, C_in, h, w) features -> (B, C_out, Y, X) BEV.
+
+    Args:
+        in_channels, out_channels: feature and BEV channels.
+        grid: BEV extent; points outside ``grid.z_range`` are dropped, pillars collapse z.
+        depth_bins: (start, stop, step) metres; bin centres start + (k + 0.5) step.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, grid: BEVGrid,
+                 depth_bins: tuple[float, float, float] = (1.0, 45.0, 1.0)) -> None:
+        super().__init__()
+        start, stop, step = depth_bins
+        num_bins = int(round((stop - start) / step))
+        self.grid = grid
+        self.register_buffer("depths", start + (torch.arange(num_bins) + 0.5) * step, persistent=False)
+        self.depth_net = nn.Sequential(
+            nn.Conv2d(in_channels, in_channels, 3, padding=1, bias=False),
+            nn.BatchNorm2d(in_channels),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, num_bins + out_channels, 1),
+        )
+        self._cache = _GeometryCache()
+
+    @property
+    def num_bins(self) -> int:
+        return self.depths.numel()
+
+    def geometry(self, intrinsics: torch.Tensor, cam2ego: torch.Tensor, hw: tuple[int, int]) -> PoolGeometry:
+        return self._cache.get(intrinsics, cam2ego, hw, lambda k, e, s: pool_geometry(
+            frustum_points(k, e, s, self.depths.float()), self.grid))
+
+    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+        b, n, _, h, w = feats.shape
+        x = self.depth_net(feats.flatten(0, 1))
+        depth = x[:, : self.num_bins].softmax(dim=1).view(b, n, self.num_bins, h, w)
+        context = x[:, self.num_bins:].reshape(b, n, -1, h, w)
+        return bev_pool(depth, context, self.geometry(intrinsics, cam2ego, (h, w)), self.grid)
+
+
+def project_references(
+    references: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor, hw: tuple[int, int],
+    min_depth: float = 0.1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project ego points (Q, Z, 3) into every camera.
+
+    Returns pixel coordinates (B, N, Q, Z, 2) at feature scale and visibility (B, N, Q, Z): in front of the
+    camera by ``min_depth`` and inside the feature map.
+    """
+    ego2cam = torch.linalg.inv(cam2ego)
+    cam = torch.einsum("bnij,qzj->bnqzi", ego2cam[..., :3, :3], references) + ego2cam[:, :, None, None, :3, 3]
+    pix = torch.einsum("bnij,bnqzj->bnqzi", intrinsics, cam)
+    depth = pix[..., 2]
+    uv = pix[..., :2] / depth.clamp(min=min_depth)[..., None]
+    h, w = hw
+    visible = ((depth > min_depth) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5)
+               & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
+    return uv, visible
+
+
+class _SCALayer(nn.Module):
+    """One spatial cross-attention layer with post-norm residuals and an FFN."""
+
+    def __init__(self, channels: int, num_heights: int, num_points: int) -> None:
+        super().__init__()
+        self.num_heights, self.num_points = num_heights, num_points
+        self.offsets = nn.Linear(channels, num_heights * num_points * 2)
+        self.weights = nn.Linear(channels, num_heights * num_points)
+        self.proj = nn.Linear(channels, channels)
+        self.norm1 = nn.LayerNorm(channels)
+        self.ffn = nn.Sequential(nn.Linear(channels, 2 * channels), nn.ReLU(inplace=True),
+                                 nn.Linear(2 * channels, channels))
+        self.norm2 = nn.LayerNorm(channels)
+        # Deformable-DETR init: zero weights, points start on a unit ring around each reference.
+        nn.init.zeros_(self.offsets.weight)
+        angle = torch.arange(num_points) * (2 * math.pi / num_points)
+        ring = torch.stack([angle.cos(), angle.sin()], dim=-1)
+        with torch.no_grad():
+            self.offsets.bias.copy_(ring.repeat(num_heights, 1).reshape(-1))
+        nn.init.zeros_(self.weights.weight)
+        nn.init.zeros_(self.weights.bias)
+
+    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
+                visible: torch.Tensor) -> torch.Tensor:
+        """query (B, Q, C), value (B, N, C, h, w), ref (B, N, Q, Z, 2), visible (B, N, Q, Z) -> (B, Q, C)."""
+        b, q, c = query.shape
+        n, h, w = value.shape[1], value.shape[3], value.shape[4]
+        k = self.num_heights * self.num_points
+        offsets = self.offsets(query).view(b, 1, q, self.num_heights, self.num_points, 2)
+        attn = self.weights(query).view(b, 1, q, k).softmax(dim=-1)
+        loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
+        size = loc.new_tensor([w, h])
+        sampled = F.grid_sample(value.flatten(0, 1), (loc + 0.5) / size * 2 - 1, align_corners=False)
+        mask = visible[..., None].expand(b, n, q, self.num_heights, self.num_points).reshape(b, n, q, k)
+        weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
+        per_camera = torch.einsum("mcqk,mqk->mcq", sampled, weight).view(b, n, c, q)
+        cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)  # (B, Q)
+        agg = per_camera.sum(dim=1) / cameras[:, None]
+        query = self.norm1(query + self.proj(agg.transpose(1, 2)))
+        return self.norm2(query + self.ffn(query))
+
+
+class SpatialCrossAttention(nn.Module):
+    """BEVFormer-style view transform: (B, N, C, h, w) features -> (B, C, Y, X) BEV.
+
+    Args:
+        channels: C of features, queries and output.
+        grid: BEV extent; each pillar has ``num_heights`` reference points evenly spread over z_range.
+        num_points: sampling points per reference point.
+        num_layers: stacked cross-attention layers.
+    """
+
+    def __init__(self, channels: int, grid: BEVGrid, num_heights: int = 4, num_points: int = 4,
+                 num_layers: int = 1) -> None:
+        super().__init__()
+        self.grid = grid
+        self.queries = nn.Embedding(grid.ny * grid.nx, channels)
+        nn.init.normal_(self.queries.weight, std=0.02)
+        self.value = nn.Conv2d(channels, channels, 1)
+        self.layers = nn.ModuleList(_SCALayer(channels, num_heights, num_points) for _ in range(num_layers))
+        z0, z1 = grid.z_range
+        heights = z0 + (torch.arange(num_heights) + 0.5) * (z1 - z0) / num_heights
+        xy = grid.cell_centres().reshape(-1, 1, 2).expand(-1, num_heights, 2)
+        refs = torch.cat([xy, heights[None, :, None].expand(xy.shape[0], -1, 1)], dim=-1)
+        self.register_buffer("references", refs, persistent=False)  # (Y * X, Z, 3)
+        self._cache = _GeometryCache()
+
+    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+        b, n, c, h, w = feats.shape
+        ref, visible = self._cache.get(intrinsics, cam2ego, (h, w), lambda k, e, s: project_references(
+            self.references.float(), k, e, s))
+        value = self.value(feats.flatten(0, 1)).view(b, n, c, h, w)
+        query = self.queries.weight[None].expand(b, -1, -1)
+        for layer in self.layers:
+            query = layer(query, value, ref.to(value.dtype), visible)
+        return query.transpose(1, 2).reshape(b, c, self.grid.ny, self.grid.nx)
