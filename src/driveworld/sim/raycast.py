@@ -13,6 +13,7 @@ inside a box or an ellipsoid does not see that primitive. The ground is one-side
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from driveworld.sim.geometry import TEX_NOISE, TEX_VEHICLE, TEX_WINDOWS, Boxes, 
 
 PACKET = 256
 T_MIN = 1e-4  # metres; keeps a shadow ray from re-hitting the surface it starts on
-_BATCH_ELEMS = 1 << 17  # G*S*K per batch: 512 kB float32 temporaries stay in cache (measured best)
+_BATCH_ELEMS = 1 << 16  # G*S*K per batch: 256 kB float32 temporaries stay in cache (measured best)
 _CULL_ELEMS = 1 << 22  # packets x primitives per culling block: 16 MB float32 temporaries
 _REJECT = 1e24  # penalty slope: any float32-representable violation >= 1e-15 lands beyond 1e9 m
 _SENTINEL_Z = -1e7  # a padding primitive this far below the ground is never within reach of any ray
@@ -352,6 +353,21 @@ def _ellipsoid_surface(ell: Ellipsoids, k: np.ndarray, p: np.ndarray) -> tuple[n
 
 
 # --------------------------------------------------------------------------- public entry points
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """Run torch single-threaded inside, restoring the caller's setting after.
+
+    The kernels' batches are small (_BATCH_ELEMS), so intra-op threads gave no measurable speed-up on 2 cores,
+    and under CPU contention (other processes on the cores) their hand-offs made rendering 3-10x slower.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _first_hits(geom: SceneGeometry, o: np.ndarray, d: np.ndarray, tmax: np.ndarray,
                 ground: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest hit per ray. o, d: (R, 3); tmax: (R,). Returns t (R,) float32 (inf on a miss), kind (R,)
@@ -359,7 +375,7 @@ def _first_hits(geom: SceneGeometry, o: np.ndarray, d: np.ndarray, tmax: np.ndar
     n = len(o)
     if not n:
         return np.zeros(0, np.float32), np.zeros(0, np.int8), np.zeros(0, np.int64)
-    with torch.inference_mode():
+    with torch.inference_mode(), _one_torch_thread():
         po, pd = _packets(np.asarray(o, np.float64), PACKET), _packets(np.asarray(d, np.float64), PACKET)
         bound = np.zeros(po.shape[:2])  # padding rays accept nothing
         bound.reshape(-1)[:n] = tmax

@@ -118,9 +118,9 @@ def render_cameras(geom: SceneGeometry, cameras: list[Camera], light: Lighting,
     Returns rgb (N, H, W, 3) uint8; depth (N, H, W) float32 z-depth in the camera frame (0 on sky);
     semantic (N, H, W) uint8 Occ3D class (255 on sky); instance (N, H, W) int64 (-1 for none).
     """
+    if not cameras or any((c.height, c.width) != (cameras[0].height, cameras[0].width) for c in cameras):
+        raise ValueError("render_cameras needs at least one camera, all of one image size")
     h, w = cameras[0].height, cameras[0].width
-    if any((c.height, c.width) != (h, w) for c in cameras):
-        raise ValueError("render_cameras needs cameras of one image size")
     d_cams = [_camera_rays(w, h, tuple(np.asarray(c.intrinsic, np.float64).ravel())) for c in cameras]
     order = d_cams[0][0]  # the tile order depends on the image size only
     z_cam = np.concatenate([d_cam[:, 2] for _, d_cam in d_cams])
