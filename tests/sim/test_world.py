@@ -159,3 +159,22 @@ def test_vehicles_never_overlap():
                 assert not pa.intersects(pb), (va.id, vb.id, traffic.time)
     moving = [v.v for v in traffic.vehicles]
     assert max(moving) > 3.0
+
+
+def test_camera_mask_stops_at_the_first_surface():
+    from driveworld.sim.geometry import Camera
+    from driveworld.sim.labels import camera_visibility
+    from driveworld.sim.rig import build_rig
+
+    front = next(c for c in build_rig(176, 64) if c.channel == "CAM_FRONT")
+    cam = Camera(front.channel, front.intrinsic, front.sensor2ego, front.width, front.height)
+    depth = np.full((1, 64, 176), 10.0, np.float32)  # a wall 10 m ahead of the camera
+    mask = camera_visibility(OCC3D_GRID, np.eye(4), [cam], depth)
+    ix = lambda x: int((x + 40) / 0.4)  # noqa: E731
+    z_cam = int((1.5 + 1) / 0.4)  # the layer at camera height
+    assert mask[ix(6.0), ix(0.0), z_cam] == 1  # in front of the wall
+    assert mask[ix(1.7 + 10.2), ix(0.0), z_cam] == 1  # the wall's own voxel
+    assert mask[ix(1.7 + 12.0), ix(0.0), z_cam] == 0  # behind it
+    assert mask[ix(-10.0), ix(0.0), z_cam] == 0  # behind the camera
+    sky = camera_visibility(OCC3D_GRID, np.eye(4), [cam], np.zeros((1, 64, 176), np.float32))
+    assert sky[ix(30.0), ix(0.0), z_cam] == 1 and sky.sum() > mask.sum()

@@ -169,18 +169,44 @@ def ray_mask(grid: Grid, ego2global: np.ndarray, origins: np.ndarray, ends: np.n
     return mask.reshape(grid.shape).numpy().astype(np.uint8)
 
 
-def camera_rays(depth: np.ndarray, intrinsic: np.ndarray, cam2global: np.ndarray, stride: int,
-                sky_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """Segments from a camera centre to what each (strided) pixel sees; sky pixels reach ``sky_range``."""
-    h, w = depth.shape
-    v, u = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
-    z = depth[v, u]
-    rays = np.stack([u + 0.5, v + 0.5, np.ones_like(u, dtype=float)], -1).reshape(-1, 3) @ np.linalg.inv(intrinsic).T
-    z = z.ravel()
-    scale = np.where(z > 0, z, sky_range / np.linalg.norm(rays, axis=1))
-    pts_cam = rays * scale[:, None]
-    ends = pts_cam @ cam2global[:3, :3].T + cam2global[:3, 3]
-    return np.broadcast_to(cam2global[:3, 3], ends.shape).copy(), ends
+def camera_visibility(grid: Grid, ego2global: np.ndarray, cameras: list, depths: np.ndarray,
+                      sky_range: float = 60.0) -> np.ndarray:
+    """(X, Y, Z) uint8 ``mask_camera``: voxels some camera sees, up to and including the first surface.
+
+    A voxel centre that projects into an image is visible when it lies in front of the depth the renderer
+    found at that pixel (plus 3/4 of a voxel, so the voxel holding the surface counts), or when that pixel is
+    sky and the centre is within ``sky_range``. This equals marching every pixel's ray through the grid
+    (Occ3D's camera ray casting) at voxel-centre resolution, at a fraction of the cost.
+
+    depths: (N_cam, H, W) z-depth in each camera frame, 0 where the pixel sees sky.
+    """
+    nx, ny, nz = grid.shape
+    cx, cy = np.meshgrid(grid.centers(0), grid.centers(1), indexing="ij")
+    columns = np.stack([cx.ravel(), cy.ravel()], -1)  # (X*Y, 2) ego frame
+    zs = torch.from_numpy(grid.centers(2)).float()
+    seen = torch.zeros(nx * ny, nz, dtype=torch.bool)
+    margin = 0.75 * grid.voxel
+    for cam, depth in zip(cameras, depths, strict=True):
+        ego2cam = np.linalg.inv(cam.cam2global) @ ego2global
+        # Cull whole voxel columns first: for (near) level cameras the image column u depends on (x, y) only.
+        pc_col = np.c_[columns, np.zeros(len(columns))] @ ego2cam[:3, :3].T + ego2cam[:3, 3]
+        u_col = cam.intrinsic[0, 0] * pc_col[:, 0] / np.maximum(pc_col[:, 2], 1e-3) + cam.intrinsic[0, 2]
+        keep = np.flatnonzero((pc_col[:, 2] > 0.1) & (u_col > -4) & (u_col < cam.width + 4))
+        if not len(keep):
+            continue
+        pts = torch.cat([torch.from_numpy(columns[keep]).float()[:, None, :].expand(-1, nz, -1),
+                         zs[None, :, None].expand(len(keep), -1, -1)], -1).reshape(-1, 3)
+        rot, trans = torch.from_numpy(ego2cam[:3, :3].T).float(), torch.from_numpy(ego2cam[:3, 3]).float()
+        pc = pts @ rot + trans
+        z = pc[:, 2]
+        k = cam.intrinsic
+        u = (k[0, 0] * pc[:, 0] / z.clamp(min=1e-3) + k[0, 2]).floor().long()
+        v = (k[1, 1] * pc[:, 1] / z.clamp(min=1e-3) + k[1, 2]).floor().long()
+        inside = (z > 0.1) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        d = torch.from_numpy(depth).float()[v.clamp(0, cam.height - 1), u.clamp(0, cam.width - 1)]
+        visible = torch.where(d > 0, z <= d + margin, pc.norm(dim=1) <= sky_range)
+        seen[torch.from_numpy(keep)] |= (inside & visible).reshape(len(keep), nz)
+    return seen.reshape(grid.shape).numpy().astype(np.uint8)
 
 
 def visible_fraction(actor: Actor, cameras: list, instance: np.ndarray, samples: int = 4) -> float:

@@ -27,7 +27,7 @@ from driveworld.sim.labels import (
     OCC3D_GRID,
     OPENSCENE_GRID,
     Actor,
-    camera_rays,
+    camera_visibility,
     ray_mask,
     visibility_level,
     visible_fraction,
@@ -60,17 +60,15 @@ class WorldConfig:
     ground_res: float = 0.1
     lidar_beams: int = 32
     lidar_azimuth: int = 1084
-    camera_mask_stride: int = 2
     warmup_s: float = 6.0
     val_fraction: float = 0.25
 
 
 PRESETS: dict[str, WorldConfig] = {
     "tiny": WorldConfig(image_size=(64, 176), keyframes=10, town_grid=(3, 2), vehicles=22, pedestrians=16,
-                        ground_res=0.2, lidar_azimuth=540, camera_mask_stride=2, warmup_s=4.0),
+                        ground_res=0.2, lidar_azimuth=540, warmup_s=4.0),
     "small": WorldConfig(image_size=(128, 352), keyframes=20, town_grid=(3, 3), vehicles=35, pedestrians=35),
-    "medium": WorldConfig(image_size=(256, 704), keyframes=40, town_grid=(4, 4), vehicles=70, pedestrians=70,
-                          camera_mask_stride=4),
+    "medium": WorldConfig(image_size=(256, 704), keyframes=40, town_grid=(4, 4), vehicles=70, pedestrians=70),
 }
 
 
@@ -224,9 +222,7 @@ def _keyframe(loc: Location, cfg: WorldConfig, ego: EgoState, actors: list[Actor
     scenery = loc.geometry
     sem, flow = voxelize(OCC3D_GRID, e2g, scenery.ground, scenery.boxes, scenery.ellipsoids, near)
     mask_lidar = ray_mask(OCC3D_GRID, e2g, scan.origins_global, scan.hits_global)
-    origins, ends = zip(*[camera_rays(r["depth"][k], c.intrinsic, c.cam2global, cfg.camera_mask_stride, 60.0)
-                          for k, c in enumerate(cameras)], strict=True)
-    mask_camera = ray_mask(OCC3D_GRID, e2g, np.concatenate(origins), np.concatenate(ends))
+    mask_camera = camera_visibility(OCC3D_GRID, e2g, cameras, r["depth"])
     os_sem, os_flow = voxelize(OPENSCENE_GRID, e2g, scenery.ground, scenery.boxes, scenery.ellipsoids, near)
 
     annotations = []
