@@ -178,3 +178,17 @@ def test_camera_mask_stops_at_the_first_surface():
     assert mask[ix(-10.0), ix(0.0), z_cam] == 0  # behind the camera
     sky = camera_visibility(OCC3D_GRID, np.eye(4), [cam], np.zeros((1, 64, 176), np.float32))
     assert sky[ix(30.0), ix(0.0), z_cam] == 1 and sky.sum() > mask.sum()
+
+
+def test_vehicles_stay_on_the_drivable_surface():
+    from driveworld.sim.world import build_location
+
+    loc = build_location("t", PRESETS["tiny"], np.random.default_rng([0, 0]))
+    traffic = Traffic(loc.town, np.random.default_rng(0))
+    traffic.spawn_vehicles(20)
+    ground = loc.geometry.ground
+    for _ in range(300):
+        traffic.step()
+        xy = np.array([traffic.vehicle_pose(v)[0] for v in traffic.vehicles])
+        row, col = ground.lookup(xy[:, 0], xy[:, 1])
+        assert (ground.classes[row, col] == OCC["driveable_surface"]).all()

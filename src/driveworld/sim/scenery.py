@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
+from shapely.geometry import MultiPoint
 
 from driveworld.classes import OCC
 from driveworld.sim.geometry import TEX_NOISE, TEX_PLAIN, TEX_WINDOWS, Boxes, Ellipsoids, GroundMap
@@ -80,10 +81,24 @@ def _dashes(line: np.ndarray, dash: float, gap: float) -> list[np.ndarray]:
     return out
 
 
+def junction_polygon(town: Town, n: int) -> np.ndarray:
+    """Convex hull of the junction disk and the corners of every road end meeting at node n.
+
+    Roads are trimmed at the junction radius along their centreline, so their outer corners lie outside the
+    disk; the hull closes those gaps and contains every connector lane.
+    """
+    pts = [_disk(town.nodes[n], town.node_radius[n])]
+    for e in town.node_edges(n):
+        end = e.centerline[:2] if e.a == n else e.centerline[::-1][:2]
+        pts.append(np.stack([offset_polyline(end, e.half_width)[0], offset_polyline(end, -e.half_width)[0]]))
+    hull = MultiPoint(np.concatenate(pts).tolist()).convex_hull
+    return np.asarray(hull.exterior.coords)[:-1]
+
+
 def build_map_layers(town: Town) -> MapLayers:
     """The town's vector map (global frame), the embedded world's counterpart of nuScenes' map expansion."""
     drivable = [_band(e.centerline, e.half_width, -e.half_width) for e in town.edges]
-    drivable += [_disk(town.nodes[n], town.node_radius[n]) for n in range(len(town.nodes))]
+    drivable += [junction_polygon(town, n) for n in range(len(town.nodes))]
     lanes = [{"centerline": ln.points, "polygon": _band(ln.points, ln.width / 2, -ln.width / 2),
               "width": ln.width, "connector": ln.edge < 0} for ln in town.lanes]
     dividers, crossings, sidewalks = [], [], []
@@ -149,7 +164,9 @@ def paint_ground(town: Town, layers: MapLayers, palette: Palette, rng: np.random
     for poly in layers.sidewalks:
         cv.fill(poly, OCC["sidewalk"])
     for n in range(len(town.nodes)):
-        cv.fill(_disk(town.nodes[n], town.node_radius[n] + SIDEWALK_WIDTH), OCC["sidewalk"])
+        hull = junction_polygon(town, n)
+        grown = town.nodes[n] + (hull - town.nodes[n]) * (1 + SIDEWALK_WIDTH / town.node_radius[n])
+        cv.fill(grown, OCC["sidewalk"])
     for poly in layers.drivable:
         cv.fill(poly, OCC["driveable_surface"])
 
