@@ -1,0 +1,289 @@
+"""Clips of T observed + L future keyframes (paper Sec. 4.1: T = 4, L = 4 at 2 Hz) in the ``driveworld.keys`` layout.
+
+``ClipDataset(index)`` serves every window of T + L consecutive keyframes of one scene (clips never cross a
+scene boundary), window starts ``stride`` keyframes apart. One clip (shapes without the batch dimension)::
+
+    IMAGES (T, N, 3, H, W) float32 normalised      INTRINSICS (T, N, 3, 3), CAM2EGO (T, N, 4, 4) float32
+    EGO2GLOBAL (T+L, 4, 4) float64                 TIMESTAMPS (T+L,) int64, ACTIONS (T+L, 2) float32
+    COMMAND (T+L,) int64                           OCC (T+L, X, Y, Z) int64, OCC_MASK_* (T+L, X, Y, Z) bool
+    FLOW (T+L, X, Y, Z, 2) float32, HAS_FLOW ()    BOXES (T+L, M, 9), BOX_LABELS / BOX_IDS (T+L, M), BOX_COUNT
+    MAP (T, 4, Y, X) uint8 (if map_size)           EGO_FUTURE (6, 2) + mask, AGENT_FUTURE (M, 6, 2) + mask
+    SCENE str, SAMPLE_TOKENS list[str]
+
+Boxes beyond ``max_boxes`` are dropped farthest first. EGO_FUTURE and AGENT_FUTURE are the next 6 keyframes
+after the last observed one (they may reach past the clip, never past the scene), in that frame's ego frame;
+agent futures follow the current frame's boxes (row m of AGENT_FUTURE is row m of BOXES[T - 1]) by track id.
+``dataset.grid`` is the occupancy grid of OCC (the index's grid, resampled to ``occ_size``).
+
+Errors (``DataError``, a ValueError; each message names the file or field and what was expected):
+
+==================================  ===========  ==============================================================
+bad input                           detected     message names
+==================================  ===========  ==============================================================
+scene shorter than T + L            __init__     scene, its keyframes, T + L
+non-finite pose / calibration       __init__     scene, sample token, field (ego2global, cam2ego, ...)
+non-finite action                   __init__     scene, sample token
+problem recorded by prepare         __init__     the recorded problem (missing file, NaN pose, ...)
+actions not from CAN, require_can   __init__     scene, sample token, the CAN files expected
+no map for the location, map_size   __init__     location, the map files expected
+missing / undecodable image         __getitem__  image path, camera, sample token
+missing / truncated label npz/npy   __getitem__  label path and the decoder's complaint
+wrong occupancy grid shape          __getitem__  label path, array, shape found and expected
+sample without occupancy path       __getitem__  sample token
+==================================  ===========  ==============================================================
+
+``on_error="raise"`` raises them; ``"skip"`` logs a warning, counts the clip in ``skipped`` (per process: a
+DataLoader worker counts its own) and serves the next loadable clip in its place.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from torch.utils.data import Dataset
+
+from driveworld import keys
+from driveworld.data import DataError
+from driveworld.data.index import ClipIndex
+from driveworld.data.maps import DEFAULT_RANGE, rasterizer
+from driveworld.data.occupancy import OCC_READERS, OccLabels, resample
+from driveworld.data.transforms import ImageAug, apply
+
+log = logging.getLogger(__name__)
+FUTURE_STEPS = 6  # 3 s at 2 Hz, the planning / motion-forecasting horizon
+_MEAN = np.array(keys.IMAGE_MEAN, dtype=np.float32)
+_STD = np.array(keys.IMAGE_STD, dtype=np.float32)
+
+
+class ClipDataset(Dataset):
+    """Clips from a ``driveworld prepare`` index (see the module docstring for the keys and the errors).
+
+    image_size: (H, W) of the returned images, None for the stored size. occ_size: (X, Y, Z), None for the
+    labels' native grid. map_size: (Y, X) BEV map rasters over ``map_range`` (x_min, y_min, x_max, y_max) m
+    in the ego frame, None for no MAP. augment: random resize / crop / flip / colour jitter per camera (one
+    draw per clip, shared by its T frames), seeded by (seed, epoch, clip index) whatever process loads it;
+    the epoch comes with the key (``dataset[(epoch, i)]``, see ``collate.EpochSampler``). require_can: refuse clips
+    whose actions were derived from poses. split: only scenes of this split. dataroot: overrides the index's.
+    """
+
+    def __init__(self, index_path: Path, T: int = 4, L: int = 4, stride: int = 1,
+                 image_size: tuple[int, int] | None = None, occ_size: tuple[int, int, int] | None = None,
+                 augment: bool = False, on_error: str = "raise", map_size: tuple[int, int] | None = None,
+                 map_range: tuple[float, float, float, float] = DEFAULT_RANGE, max_boxes: int = 128,
+                 flow: bool = True, require_can: bool = False, split: str | None = None, seed: int = 0,
+                 dataroot: Path | None = None) -> None:
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error {on_error!r} must be 'raise' or 'skip'")
+        if T < 1 or L < 0 or stride < 1 or max_boxes < 1:
+            raise ValueError(f"need T >= 1, L >= 0, stride >= 1, max_boxes >= 1 (got {T}, {L}, {stride}, {max_boxes})")
+        self.index = ClipIndex.load(index_path)
+        self.root = Path(dataroot) if dataroot is not None else self.index.dataroot
+        self.T, self.L, self.stride = T, L, stride
+        self.image_size, self.occ_size, self.map_size, self.map_range = image_size, occ_size, map_size, map_range
+        self.augment, self.on_error, self.max_boxes, self.flow = augment, on_error, max_boxes, flow
+        self.require_can, self.seed = require_can, seed
+        self.grid = self.index.grid if occ_size is None else self.index.grid.resampled(occ_size)
+        self.skipped = 0
+        self._bad: set[int] = set()
+        self._maps: dict[str, object] = {}
+        self.clips: list[int] = []
+        for scene in self.index.scenes:
+            if split is None or scene["split"] == split:
+                self._add_scene(scene)
+        if not self.clips:
+            raise DataError(f"{self.index.path}: no clip of {T} + {L} keyframes"
+                            + (f" in split {split!r}" if split else "") + f" ({self.skipped} skipped)")
+        if map_size is not None:  # fail now, not in a worker, if a location has no map
+            for location in sorted({self.index.scenes[self.index.arrays["scene"][s]]["location"] for s in self.clips}):
+                self._rasterizer(location)
+
+    # ------------------------------------------------------------------------------------------ clip selection
+    def _refuse(self, message: str) -> None:
+        if self.on_error == "raise":
+            raise DataError(message)
+        self.skipped += 1
+        log.warning("skipping: %s", message)
+
+    def _add_scene(self, scene: dict) -> None:
+        n, need = scene["stop"] - scene["start"], self.T + self.L
+        if n < need:
+            self._refuse(f"scene {scene['name']} has {n} keyframes, a clip needs T + L = {need}")
+            return
+        for start in range(scene["start"], scene["stop"] - need + 1, self.stride):
+            problem = self._clip_problem(scene["name"], start)
+            if problem:
+                self._refuse(problem)
+            else:
+                self.clips.append(start)
+
+    def _clip_problem(self, scene: str, start: int) -> str | None:
+        a = self.index.arrays
+        for f in range(start, start + self.T + self.L):
+            sample = self.index.samples[f]
+            where = f"scene {scene} sample {sample['token']}"
+            observed = f < start + self.T
+            problems = sample["problems"] + (sample["image_problems"] if observed else [])
+            if problems:
+                return problems[0]
+            checks = [("ego2global", a["ego2global"][f]), ("actions", a["actions"][f])]
+            if observed:
+                checks += [("intrinsics", a["intrinsics"][f]), ("cam2ego", a["cam2ego"][f])]
+            for name, value in checks:
+                if not np.isfinite(value).all():
+                    return f"{where}: {name} is not finite in {self.index.path}"
+            if self.require_can and not a["action_from_can"][f]:
+                return (f"{where}: no CAN message at or before the sample (actions come from ego poses); "
+                        f"require_can needs {self.root}/can_bus/{scene}_pose.json and _steeranglefeedback.json")
+        return None
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Clip ``key``, or ``(epoch, clip)`` as ``collate.EpochSampler`` yields: the epoch seeds augmentation."""
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        if self.on_error == "raise":
+            return self._load(i, epoch)
+        for k in range(len(self.clips)):
+            j = (i + k) % len(self.clips)
+            if j in self._bad:
+                continue
+            try:
+                return self._load(j, epoch)
+            except DataError as err:
+                self._bad.add(j)
+                self.skipped += 1
+                log.warning("skipping clip %d: %s", j, err)
+        raise DataError(f"{self.index.path}: no clip could be loaded ({self.skipped} skipped)")
+
+    # ---------------------------------------------------------------------------------------------- loading
+    def _load(self, i: int, epoch: int) -> dict:
+        start = self.clips[i]
+        frames = np.arange(start, start + self.T + self.L)
+        a, samples = self.index.arrays, self.index.samples
+        scene = self.index.scenes[int(a["scene"][start])]
+        rng = np.random.default_rng([self.seed, epoch, i])
+        n_cam = len(self.index.cameras)
+        augs = [ImageAug.sample(rng) if self.augment else ImageAug() for _ in range(n_cam)]
+        images, intrinsics, cam2ego = self._images(frames[:self.T], augs)
+        labels = [self._occupancy(int(f)) for f in frames]
+        has_flow = self.flow and all(lab.flow is not None for lab in labels)
+        boxes, box_labels, box_ids, counts = self._boxes(frames)
+        out = {
+            keys.IMAGES: torch.from_numpy(images),
+            keys.INTRINSICS: torch.from_numpy(intrinsics.astype(np.float32)),
+            keys.CAM2EGO: torch.from_numpy(cam2ego.astype(np.float32)),
+            keys.EGO2GLOBAL: torch.from_numpy(a["ego2global"][frames].copy()),
+            keys.TIMESTAMPS: torch.from_numpy(a["timestamps"][frames].copy()),
+            keys.ACTIONS: torch.from_numpy(a["actions"][frames].astype(np.float32)),
+            keys.COMMAND: torch.from_numpy(a["command"][frames].copy()),
+            keys.OCC: torch.from_numpy(np.stack([lab.semantics for lab in labels])),
+            keys.OCC_MASK_CAMERA: torch.from_numpy(np.stack([lab.mask_camera for lab in labels])),
+            keys.OCC_MASK_LIDAR: torch.from_numpy(np.stack([lab.mask_lidar for lab in labels])),
+            keys.BOXES: torch.from_numpy(boxes),
+            keys.BOX_LABELS: torch.from_numpy(box_labels),
+            keys.BOX_IDS: torch.from_numpy(box_ids),
+            keys.BOX_COUNT: torch.from_numpy(counts),
+            keys.SCENE: scene["name"],
+            keys.SAMPLE_TOKENS: [samples[int(f)]["token"] for f in frames],
+        }
+        if self.flow:
+            shape = (len(frames), *labels[0].semantics.shape, 2)
+            flow = np.stack([lab.flow for lab in labels]) if has_flow else np.zeros(shape, dtype=np.float32)
+            out[keys.FLOW], out[keys.HAS_FLOW] = torch.from_numpy(flow), torch.tensor(has_flow)
+        out.update(self._futures(start + self.T - 1, int(scene["stop"]), boxes[self.T - 1], box_ids[self.T - 1]))
+        if self.map_size is not None:
+            raster = self._rasterizer(scene["location"])
+            out[keys.MAP] = torch.from_numpy(np.stack([raster.rasterize(a["ego2global"][f], self.map_size,
+                                                                        self.map_range) for f in frames[:self.T]]))
+        return out
+
+    def _images(self, frames: np.ndarray, augs: list[ImageAug]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(T, N, 3, H, W) normalised images with their (T, N, 3, 3) intrinsics and (T, N, 4, 4) cam2ego."""
+        a = self.index.arrays
+        images, ks, extrinsics = [], [], []
+        for f in frames:
+            sample = self.index.samples[int(f)]
+            row_img, row_k, row_e = [], [], []
+            for c, channel in enumerate(self.index.cameras):
+                image = self._read_image(self.root / sample["cams"][c], channel, sample["token"])
+                size = self.image_size or (image.size[1], image.size[0])
+                pixels, k, e = apply(image, a["intrinsics"][f, c], a["cam2ego"][f, c], size, augs[c])
+                row_img.append(((pixels - _MEAN) / _STD).transpose(2, 0, 1))
+                row_k.append(k)
+                row_e.append(e)
+            images.append(row_img)
+            ks.append(row_k)
+            extrinsics.append(row_e)
+        try:
+            stacked = np.asarray(images, dtype=np.float32)
+        except ValueError:
+            raise DataError(f"clip at sample {self.index.samples[int(frames[0])]['token']}: camera images differ "
+                            "in size; pass image_size=(H, W)") from None
+        return stacked, np.asarray(ks), np.asarray(extrinsics)
+
+    @staticmethod
+    def _read_image(path: Path, channel: str, token: str) -> Image.Image:
+        try:
+            with Image.open(path) as image:
+                image.load()
+                return image.convert("RGB")
+        except FileNotFoundError:
+            raise DataError(f"{path}: image file missing ({channel} of sample {token})") from None
+        except (UnidentifiedImageError, OSError, SyntaxError) as err:
+            raise DataError(f"{path}: cannot decode the image ({channel} of sample {token}): {err}") from None
+
+    def _occupancy(self, f: int) -> OccLabels:
+        sample = self.index.samples[f]
+        if not sample["occ"]:
+            raise DataError(f"sample {sample['token']}: no occupancy label path in {self.index.path}")
+        flow = self.root / sample["flow"] if self.flow and sample["flow"] else None
+        labels = OCC_READERS[self.index.meta["occ"]](self.root / sample["occ"], flow)
+        return resample(labels, self.occ_size) if self.occ_size is not None else labels
+
+    def _boxes(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per frame the nearest ``max_boxes`` boxes, padded: (F, M, 9), (F, M), (F, M), (F,)."""
+        n, m = len(frames), self.max_boxes
+        boxes = np.zeros((n, m, 9), dtype=np.float32)
+        labels = np.full((n, m), -1, dtype=np.int64)
+        ids = np.full((n, m), -1, dtype=np.int64)
+        counts = np.zeros(n, dtype=np.int64)
+        for t, f in enumerate(frames):
+            b, lab, tid = self.index.boxes(int(f))
+            keep = np.argsort(np.hypot(b[:, 0], b[:, 1]), kind="stable")[:m]
+            counts[t] = len(keep)
+            boxes[t, :len(keep)], labels[t, :len(keep)], ids[t, :len(keep)] = b[keep], lab[keep], tid[keep]
+        return boxes, labels, ids, counts
+
+    def _futures(self, current: int, stop: int, boxes: np.ndarray, ids: np.ndarray) -> dict:
+        """Ego and agent waypoints of the next FUTURE_STEPS keyframes in the ``current`` sample's ego frame."""
+        a = self.index.arrays
+        global2current = np.linalg.inv(a["ego2global"][current])
+        ego = np.zeros((FUTURE_STEPS, 2), dtype=np.float32)
+        ego_mask = np.zeros(FUTURE_STEPS, dtype=bool)
+        agents = np.zeros((len(ids), FUTURE_STEPS, 2), dtype=np.float32)
+        agent_mask = np.zeros((len(ids), FUTURE_STEPS), dtype=bool)
+        row_of = {int(t): m for m, t in enumerate(ids) if t >= 0}
+        for k in range(FUTURE_STEPS):
+            f = current + 1 + k
+            if f >= stop or not np.isfinite(a["ego2global"][f]).all():
+                break
+            to_current = global2current @ a["ego2global"][f]
+            ego[k], ego_mask[k] = to_current[:2, 3], True
+            b, _, tid = self.index.boxes(f)
+            rows = [(row_of[int(t)], j) for j, t in enumerate(tid) if int(t) in row_of]
+            if rows:
+                m_idx, j_idx = np.array(rows).T
+                centres = np.c_[b[j_idx, :3], np.ones(len(j_idx))] @ to_current.T
+                agents[m_idx, k], agent_mask[m_idx, k] = centres[:, :2], True
+        return {keys.EGO_FUTURE: torch.from_numpy(ego), keys.EGO_FUTURE_MASK: torch.from_numpy(ego_mask),
+                keys.AGENT_FUTURE: torch.from_numpy(agents), keys.AGENT_FUTURE_MASK: torch.from_numpy(agent_mask)}
+
+    def _rasterizer(self, location: str):
+        if location not in self._maps:  # built lazily per process: DataLoader workers each hold their own
+            self._maps[location] = rasterizer(self.root, location, self.index.meta["maps"].get(location))
+        return self._maps[location]

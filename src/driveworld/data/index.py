@@ -1,0 +1,200 @@
+"""The clip index written by ``driveworld prepare``: one safe, self-describing file per dataset.
+
+The index is a zip archive (``.npz``-compatible) holding ``index.json`` plus one ``.npy`` per array, written with
+``allow_pickle=False`` and read back the same way: loading an index never runs code. It is written to a
+temporary sibling and renamed into place, so a reader sees the old index or the new one, never half of one.
+
+``index.json``: ``schema_version`` (:data:`SCHEMA_VERSION`), ``format`` ("nuscenes" | "openscene"),
+``dataroot`` (absolute; every path below is relative to it), ``version``, ``occ`` ("occ3d" | "openscene"),
+``occ_grid`` (the labels' native grid, see ``occupancy.Grid``), ``cameras`` (``classes.CAMERAS`` order),
+``detection_classes``, ``maps`` {location: {"kind", "path"} or null}, ``scenes`` [{name, location, split,
+start, stop, commands}] (samples ``start:stop`` in time order, ``commands`` says where the driving commands
+came from), ``samples`` [{token, cams (N paths), occ, flow (path or null), problems, image_problems (lists of str: what
+is wrong with the sample / with its camera images)}].
+
+Arrays (S samples, B boxes in all, N cameras):
+
+=============== ================= =======================================================================
+name            shape, dtype      content
+=============== ================= =======================================================================
+timestamps      (S,) int64        sample timestamp, microseconds
+scene           (S,) int64        index into ``scenes``
+ego2global      (S, 4, 4) f64     ego pose at the sample (nuScenes: the LIDAR_TOP sample_data's ego pose)
+intrinsics      (S, N, 3, 3) f64  camera matrices of the stored images
+cam2ego         (S, N, 4, 4) f64  OpenCV camera axes -> the sample's ego frame (ego motion folded in)
+actions         (S, 2) f64        speed m/s, steering-wheel angle rad (positive left)
+action_from_can (S,) bool         True where the action was read from the CAN bus
+command         (S,) int64        0 right, 1 left, 2 straight
+box_offsets     (S + 1,) int64    boxes of sample i are rows box_offsets[i]:box_offsets[i + 1]
+boxes           (B, 9) f64        x, y, z, w, l, h, yaw, vx, vy in the sample's ego frame
+box_labels      (B,) int64        index into ``classes.NUSC_DETECTION_CLASSES``
+box_ids         (B,) int64        track id: one per instance token, stable over the whole index
+=============== ================= =======================================================================
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from driveworld.data import DataError
+from driveworld.data.occupancy import Grid
+
+SCHEMA_VERSION = 1
+META_MEMBER = "index.json"
+ARRAYS: dict[str, tuple[str, int]] = {  # name -> (dtype, ndim)
+    "timestamps": ("int64", 1),
+    "scene": ("int64", 1),
+    "ego2global": ("float64", 3),
+    "intrinsics": ("float64", 4),
+    "cam2ego": ("float64", 4),
+    "actions": ("float64", 2),
+    "action_from_can": ("bool", 1),
+    "command": ("int64", 1),
+    "box_offsets": ("int64", 1),
+    "boxes": ("float64", 2),
+    "box_labels": ("int64", 1),
+    "box_ids": ("int64", 1),
+}
+
+
+def write_index(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
+    """Write ``meta`` (JSON-able) and ``arrays`` (exactly :data:`ARRAYS`) atomically to ``path``."""
+    path = Path(path)
+    if set(arrays) != set(ARRAYS):
+        raise ValueError(f"index arrays {sorted(arrays)} != {sorted(ARRAYS)}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+                zf.writestr(META_MEMBER, json.dumps({**meta, "schema_version": SCHEMA_VERSION}, indent=1,
+                                                    sort_keys=True, allow_nan=False))
+                for name, (dtype, _) in ARRAYS.items():
+                    buf = io.BytesIO()
+                    np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name], dtype=dtype),
+                                              allow_pickle=False)
+                    zf.writestr(f"{name}.npy", buf.getvalue())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+@dataclass
+class ClipIndex:
+    """A loaded index: ``meta`` (index.json) and ``arrays`` (see the module docstring)."""
+
+    path: Path
+    meta: dict
+    arrays: dict[str, np.ndarray]
+
+    @classmethod
+    def load(cls, path: Path) -> ClipIndex:
+        """Read and validate an index; DataError naming the file and the problem otherwise."""
+        path = Path(path)
+        try:
+            with zipfile.ZipFile(path) as zf:
+                meta = json.loads(zf.read(META_MEMBER))
+                version = meta.get("schema_version")
+                if version != SCHEMA_VERSION:
+                    raise DataError(f"{path}: index schema version {version!r}, this driveworld reads version "
+                                    f"{SCHEMA_VERSION}: rebuild it with `driveworld prepare`")
+                arrays = {}
+                for name, (dtype, ndim) in ARRAYS.items():
+                    with zf.open(f"{name}.npy") as f:
+                        array = np.lib.format.read_array(f, allow_pickle=False)
+                    if array.dtype != np.dtype(dtype) or array.ndim != ndim:
+                        raise DataError(f"{path}: array {name} is {array.dtype} with {array.ndim} dims, expected "
+                                        f"{dtype} with {ndim}")
+                    arrays[name] = array
+        except FileNotFoundError:
+            raise DataError(f"{path}: index file not found (build one with `driveworld prepare`)") from None
+        except (zipfile.BadZipFile, KeyError, EOFError, OSError, ValueError) as err:
+            if isinstance(err, DataError):
+                raise
+            raise DataError(f"{path}: not a driveworld index or truncated ({type(err).__name__}: {err})") from None
+        index = cls(path, meta, arrays)
+        index._check()
+        return index
+
+    def _check(self) -> None:
+        s, a = len(self.samples), self.arrays
+        per_sample = ("timestamps", "scene", "ego2global", "intrinsics", "cam2ego", "actions", "action_from_can",
+                      "command")
+        bad = [n for n in per_sample if len(a[n]) != s]
+        b = int(a["box_offsets"][-1]) if len(a["box_offsets"]) else -1
+        if bad or len(a["box_offsets"]) != s + 1 or any(len(a[n]) != b for n in ("boxes", "box_labels", "box_ids")):
+            raise DataError(f"{self.path}: inconsistent index: {s} samples, arrays {bad or 'box_*'} disagree")
+
+    @property
+    def dataroot(self) -> Path:
+        return Path(self.meta["dataroot"])
+
+    @property
+    def scenes(self) -> list[dict]:
+        return self.meta["scenes"]
+
+    @property
+    def samples(self) -> list[dict]:
+        return self.meta["samples"]
+
+    @property
+    def cameras(self) -> list[str]:
+        return self.meta["cameras"]
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.from_json(self.meta["occ_grid"])
+
+    def boxes(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample ``i``'s boxes (B_i, 9), labels (B_i,) and track ids (B_i,)."""
+        lo, hi = self.arrays["box_offsets"][i], self.arrays["box_offsets"][i + 1]
+        return self.arrays["boxes"][lo:hi], self.arrays["box_labels"][lo:hi], self.arrays["box_ids"][lo:hi]
+
+
+@dataclass
+class SampleRecord:
+    """One keyframe as a source reader sees it, before it becomes rows of the index arrays.
+
+    ego2global (4, 4); intrinsics (N, 3, 3); cam2ego (N, 4, 4); boxes (B, 9) in the ego frame (x, y, z, w, l, h,
+    yaw, vx, vy); labels (B,) detection-class indices; instances (B,) instance tokens. ``command`` and
+    ``can_action`` are set where the source itself records them; ``camera_problems`` lists what the reader found
+    wrong with the sample's cameras (the index builder adds its own checks).
+    """
+
+    token: str
+    timestamp: int
+    ego2global: np.ndarray
+    cams: list[str]
+    intrinsics: np.ndarray
+    cam2ego: np.ndarray
+    boxes: np.ndarray
+    labels: np.ndarray
+    instances: list[str]
+    occ: str | None
+    flow: str | None
+    command: int | None = None
+    can_action: tuple[float, float] | None = None
+    camera_problems: list[str] = field(default_factory=list)
+
+
+@dataclass
+class SceneSamples:
+    """One scene's samples in time order; ``can`` holds its (pose, steeranglefeedback) messages if any."""
+
+    name: str
+    location: str
+    split: str
+    samples: list[SampleRecord]
+    can: tuple[list[dict], list[dict]] | None = None
