@@ -3,6 +3,8 @@
     driveworld sim --preset tiny --scenes 4 --seed 0 --out data/tiny          # nuScenes + Occ3D root
     driveworld sim --preset tiny --scenes 2 --format openscene --out data/os   # OpenScene-style root
     driveworld sim --preset tiny --scenes 1 --preview docs/images/preview.png  # a quick look, no export
+    driveworld prepare --dataroot data/tiny --version v1.0-trainval --occ occ3d --out data/tiny/index.npz
+    driveworld bench-data --index data/tiny/index.npz                         # loader clips/s
     driveworld bench-sim --sizes 128x352 256x704                              # frames/s of the world
     driveworld demo --out runs/demo
 
@@ -21,6 +23,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from driveworld.data import DataError
 from driveworld.sim.world import PRESETS, generate_world
 
 
@@ -156,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--docs", default="docs")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
+
+    from driveworld.data import bench as data_bench
+    from driveworld.data import prepare
+
+    prepare.register(sub)
+    data_bench.register(sub)
     return p
 
 
@@ -164,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     _set_threads(args.threads)
     try:
         return args.func(args)
-    except (UserError, FileExistsError) as err:
+    except (UserError, FileExistsError, DataError) as err:
         print(f"driveworld: error: {err}", file=sys.stderr)
         return 2
 
