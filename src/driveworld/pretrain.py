@@ -1,0 +1,318 @@
+"""``driveworld pretrain`` and ``driveworld export-encoder``.
+
+    driveworld pretrain --preset cpu --data data/tiny --out runs/pre --steps 2000 --set train.lr=1e-4
+    driveworld pretrain --preset cpu --data data/tiny --out runs/pre --resume        # continue after a stop
+    torchrun --standalone --nproc_per_node 8 -m driveworld.pretrain --preset paper --data IDX --out runs/paper
+    driveworld export-encoder runs/pre runs/pre/encoder.safetensors                  # for fine-tuning
+
+The run directory receives ``config.yaml`` (resolved), ``metrics.jsonl``, ``tensorboard/``, ``checkpoints/``
+and, at the end, ``eval.json`` (``val_loss``, ``occ_miou_t0``, ``occ_iou_t0``, ``occ_miou_t+k`` for the k-th
+imagined frame, ...). With ``--resume`` the base config is the run's own ``config.yaml``; ``--steps`` and a few
+bookkeeping keys may change (``train.loop.RESUMABLE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+from safetensors.torch import save
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from driveworld import keys
+from driveworld.config import (
+    PRESETS,
+    ConfigError,
+    RunConfig,
+    apply_overrides,
+    from_yaml,
+    load_config,
+    run_preset,
+    to_yaml,
+)
+from driveworld.data import DataError
+from driveworld.data.collate import collate_clips
+from driveworld.eval.occupancy3d import OccupancyMetrics
+from driveworld.models.build import build_occ_pretrain_model, build_world_model
+from driveworld.train import rng
+from driveworld.train.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    atomic_write_json,
+    find_latest,
+    git_hash,
+    load_checkpoint,
+    load_weights,
+)
+from driveworld.train.distributed import barrier, init_distributed, shutdown
+from driveworld.train.loop import TrainingDiverged, to_device, train
+from driveworld.train.numerics import autocast_factory, resolve_amp
+
+log = logging.getLogger(__name__)
+DatasetFactory = Callable[[RunConfig, str], Dataset]
+Collate = Callable[[list[dict]], dict]
+
+
+def default_dataset_factory(cfg: RunConfig, split: str) -> Dataset:
+    """The clips of ``split`` ("train" / "val") of the index ``cfg.data.root`` (a file written by `driveworld
+    prepare`, or a dataset root holding one as ``index.npz``), with the model's window and sizes."""
+    from driveworld.data.dataset import ClipDataset
+
+    d = cfg.data
+    index = Path(d.root)
+    if index.is_dir():
+        if not (index / "index.npz").is_file():
+            raise ConfigError(f"{index} holds no index.npz: build one with `driveworld prepare --dataroot {index} "
+                              f"--out {index / 'index.npz'}` and pass it (or the root) as --data")
+        index = index / "index.npz"
+    return ClipDataset(index, T=d.observe_steps, L=d.imagine_steps, stride=d.stride, image_size=d.image_size,
+                       occ_size=d.occ_size, augment=d.augment and split == "train", split=split, seed=cfg.train.seed)
+
+
+def _takes_epoch_keys(dataset: Dataset) -> bool:
+    # ClipDataset seeds augmentation from (epoch, index) keys. If its module was never imported, the dataset
+    # cannot be one: no need to import the data pipeline to find out.
+    module = sys.modules.get("driveworld.data.dataset")
+    return module is not None and isinstance(dataset, module.ClipDataset)
+
+
+def build_model(cfg: RunConfig) -> nn.Module:
+    """The model of ``cfg.objective``, initialised from ``train.seed`` (identically on every rank)."""
+    rng.seed_all(cfg.train.seed)
+    if cfg.objective == "driveworld":
+        return build_world_model(cfg.model)
+    return build_occ_pretrain_model(cfg.model)
+
+
+class OccupancyEvaluator:
+    """Validation loss and Occ3D mIoU / IoU (camera-visible voxels) of the current frame (t0, the last
+    observed) and of each imagined frame (t+k), over the first ``max_clips`` clips (0: all) of ``dataset``.
+    Called with the model in eval mode under no_grad, so its latent is the posterior / prior mean."""
+
+    def __init__(self, dataset: Dataset, collate_fn: Collate, device: torch.device, batch_size: int = 1,
+                 max_clips: int = 0, amp: torch.dtype | None = None, num_workers: int = 0) -> None:
+        n = len(dataset) if max_clips == 0 else min(max_clips, len(dataset))
+        self.loader = DataLoader(dataset, batch_size=batch_size, sampler=range(n), collate_fn=collate_fn,
+                                 num_workers=num_workers)
+        self.device, self.autocast = device, autocast_factory(device, amp)
+
+    def __call__(self, model: nn.Module) -> dict[str, float]:
+        per_frame: dict[int, OccupancyMetrics] = {}
+        loss_sum, clips = 0.0, 0
+        for batch in self.loader:
+            batch = to_device(batch, self.device)
+            with self.autocast():
+                loss, _ = model(batch)
+                logits = model.predict(batch)["occupancy"]  # (B, F, K, X, Y, Z)
+            b = logits.shape[0]
+            loss_sum, clips = loss_sum + float(loss) * b, clips + b
+            t = batch[keys.IMAGES].shape[1]
+            pred = logits.argmax(2).cpu()
+            for f in range(t - 1, pred.shape[1]):
+                metric = per_frame.setdefault(f - (t - 1), OccupancyMetrics(logits.shape[2]))
+                metric.update(pred[:, f], batch[keys.OCC][:, f].cpu(), batch[keys.OCC_MASK_CAMERA][:, f].cpu())
+        out = {"val_loss": loss_sum / max(clips, 1), "val_clips": float(clips)}
+        for k, metric in sorted(per_frame.items()):
+            scores = metric.compute()
+            name = "t0" if k == 0 else f"t+{k}"
+            out[f"occ_miou_{name}"], out[f"occ_iou_{name}"] = scores["occ_miou"], scores["occ_iou"]
+        return out
+
+
+def run_pretrain(cfg: RunConfig, out_dir: Path, resume: bool = False, dataset_factory: DatasetFactory | None = None,
+                 collate_fn: Collate | None = None,
+                 evaluate: Callable[[nn.Module], dict[str, float]] | None = None) -> dict:
+    """Pre-train as ``cfg`` says into ``out_dir`` (see the module docstring); returns a summary with
+    ``status`` ("completed" / "interrupted"), ``step``, ``skipped_steps``, ``checkpoint`` and ``eval``.
+
+    dataset_factory(cfg, split): a map-style dataset of clip dicts (``driveworld.keys``), split "train" or
+    "val"; default ``default_dataset_factory``. collate_fn: list of clips -> batch; default
+    ``driveworld.data.collate.collate_clips``. evaluate(model) -> flat metrics, run on rank 0 every
+    ``train.eval_every`` steps and at the end (into ``eval.json``); default ``OccupancyEvaluator`` on the
+    "val" split. Under torchrun the process group is joined here and left at the end.
+    """
+    out_dir = Path(out_dir)
+    factory = dataset_factory or default_dataset_factory
+    collate = collate_fn or collate_clips
+    env = init_distributed(cfg.train.device)
+    try:
+        if not resume and find_latest(out_dir / "checkpoints") is not None:
+            raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
+                                  f"or choose another --out")
+        if env.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+        dataset = factory(cfg, "train")
+        if evaluate is None:
+            evaluate = _LazyEvaluator(factory, cfg, collate, env.device)
+        model = build_model(cfg)
+        result = train(model, dataset, collate, cfg, out_dir, env=env, resume=resume, evaluate=evaluate,
+                       epoch_keys=_takes_epoch_keys(dataset))
+        metrics: dict[str, float] = {}
+        if result.status == "completed" and env.is_main:
+            model.eval()
+            with torch.no_grad():
+                metrics = {k: float(v) for k, v in evaluate(model).items()}
+            split = {"split": evaluate.split} if isinstance(evaluate, _LazyEvaluator) else {}
+            atomic_write_json(out_dir / "eval.json", {"step": result.step, **split, **metrics})
+        barrier(env)
+    finally:
+        shutdown(env)
+    return {"rank": env.rank, "status": result.status, "step": result.step, "skipped_steps": result.skipped_steps,
+            "checkpoint": None if result.checkpoint is None else str(result.checkpoint), "eval": metrics,
+            "out_dir": str(out_dir)}
+
+
+class _LazyEvaluator:
+    """The default evaluator: the "val" split, built on first use (a run that never evaluates needs none);
+    the "train" split, with a warning, where "val" has no clip (a small simulated root)."""
+
+    def __init__(self, factory: DatasetFactory, cfg: RunConfig, collate_fn: Collate, device: torch.device) -> None:
+        self.factory, self.cfg, self.collate, self.device = factory, cfg, collate_fn, device
+        self.evaluator: OccupancyEvaluator | None = None
+        self.split = "val"
+
+    def __call__(self, model: nn.Module) -> dict[str, float]:
+        if self.evaluator is None:
+            c = self.cfg
+            try:
+                dataset = self.factory(c, "val")
+            except DataError as err:
+                log.warning("evaluating on the train split: %s", err)
+                self.split, dataset = "train", self.factory(c, "train")
+            self.evaluator = OccupancyEvaluator(dataset, self.collate, self.device, c.data.batch_size,
+                                                c.train.eval_clips, resolve_amp(c.train.amp, self.device),
+                                                c.data.num_workers)
+        return self.evaluator(model)
+
+
+ENCODER_GROUPS = {"encoder.": "", "prompt.": "prompt."}  # world-model prefix -> exported prefix
+
+
+def export_encoder(ckpt: str | Path, out: str | Path) -> dict:
+    """Write the pre-trained encoder (and task prompt, if any) of a checkpoint for fine-tuning.
+
+    ckpt: a run directory, its ``checkpoints/``, a checkpoint's .safetensors, or a bare state-dict file.
+    out: the .safetensors to write; the JSON sidecar goes next to it (``.json``). Keys ``encoder.backbone.*``
+    become ``backbone.*`` -- torchvision ResNet names under a ``backbone.`` group, so stripping that prefix
+    gives a state dict ``models.backbone.load_backbone_weights`` and torchvision accept -- and likewise
+    ``neck.*``, ``view_transform.*``, ``prompt.*``. Returns the sidecar.
+    """
+    src, out = Path(ckpt), Path(out)
+    stem = src.with_name(src.name.split(".")[0])
+    if src.is_dir() or stem.with_suffix(".json").exists():
+        loaded = load_checkpoint(src)
+        weights, meta, src = loaded.weights, loaded.meta, loaded.path
+    else:
+        weights, meta = load_weights(src), {}
+    exported = {}
+    for prefix, new in ENCODER_GROUPS.items():
+        exported.update({new + k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)})
+    if not any(k.startswith("backbone.") for k in exported):
+        raise CheckpointError(f"{src}: no 'encoder.backbone.*' weights: not a DriveWorld / occupancy checkpoint")
+    groups: dict[str, int] = {}
+    for k in exported:
+        groups[k.split(".")[0]] = groups.get(k.split(".")[0], 0) + 1
+    sidecar = {"source": str(src), "step": meta.get("step"), "config_hash": meta.get("config_hash"),
+               "source_git_hash": meta.get("git_hash"), "git_hash": git_hash(), "groups": groups,
+               "backbone_naming": "torchvision ResNet under 'backbone.'"}
+    if "config" in meta:
+        enc = from_yaml(meta["config"]).model.encoder
+        sidecar["backbone"] = {"depth": enc.depth, "base_width": enc.base_width, "dcn": enc.dcn}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out, save({k: v.contiguous() for k, v in exported.items()}, metadata={"source": str(src)}))
+    atomic_write_json(out.with_suffix(".json"), sidecar)
+    return sidecar
+
+
+# --- command line ------------------------------------------------------------------------------------------
+
+
+def add_pretrain_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="run preset (default: cpu)")
+    p.add_argument("--config", default=None, help="start from this YAML instead of the preset")
+    p.add_argument("--data", default=None, help="nuScenes-format root or an index from `driveworld prepare`")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (overrides the preset)")
+    p.add_argument("--seed", type=int, default=None, help="sets train.seed and model.seed")
+    p.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. --set train.lr=1e-4 model.latent=rssm")
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's latest checkpoint")
+
+
+def resolve_cli_config(args: argparse.Namespace) -> RunConfig:
+    """Preset (or --config, or on --resume the run's config.yaml) + --data/--steps/--seed + --set."""
+    saved = Path(args.out) / "config.yaml"
+    if args.resume and saved.exists():
+        cfg = load_config(saved)
+    elif args.config:
+        cfg = load_config(args.config)
+    else:
+        cfg = run_preset(args.preset)
+    overrides = []
+    if args.data is not None:
+        overrides.append(f"data.root={args.data}")
+    if args.steps is not None:
+        overrides.append(f"train.steps={args.steps}")
+    if args.seed is not None:
+        overrides += [f"train.seed={args.seed}", f"model.seed={args.seed}"]
+    return apply_overrides(cfg, overrides + list(args.overrides))
+
+
+def _fail(err: BaseException, code: int) -> int:
+    print(f"driveworld: error: {err}", file=sys.stderr)
+    return code
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    try:
+        cfg = resolve_cli_config(args)
+        if not cfg.data.root:
+            raise ConfigError("no data: pass --data ROOT_OR_INDEX (or set data.root)")
+        summary = run_pretrain(cfg, Path(args.out), resume=args.resume)
+    except (ConfigError, DataError, CheckpointError, FileExistsError, FileNotFoundError) as err:
+        return _fail(err, 2)
+    except TrainingDiverged as err:
+        return _fail(err, 1)
+    if summary["rank"] == 0:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_export_encoder(args: argparse.Namespace) -> int:
+    try:
+        print(json.dumps(export_encoder(args.ckpt, args.out)))
+    except (CheckpointError, ConfigError) as err:
+        return _fail(err, 2)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``pretrain`` and ``export-encoder`` to the ``driveworld`` command's subparsers."""
+    p = subparsers.add_parser("pretrain", help="4D pre-training of the world model (paper Sec. 3)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_pretrain_arguments(p)
+    p.set_defaults(func=cmd_pretrain)
+    e = subparsers.add_parser("export-encoder", help="write a checkpoint's encoder for fine-tuning",
+                              description="example: driveworld export-encoder runs/pre runs/pre/encoder.safetensors")
+    e.add_argument("ckpt", help="run directory, checkpoints/ directory or checkpoint .safetensors")
+    e.add_argument("out", help="output .safetensors (a .json sidecar is written next to it)")
+    e.set_defaults(func=cmd_export_encoder)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m driveworld.pretrain`` (the entry point torchrun launches on every rank)."""
+    parser = argparse.ArgumentParser(prog="driveworld.pretrain", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_pretrain_arguments(parser)
+    return cmd_pretrain(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

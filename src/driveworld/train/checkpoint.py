@@ -1,0 +1,203 @@
+"""Checkpoints that describe themselves, are written atomically and are loaded without unpickling code.
+
+A checkpoint of step s in ``<run>/checkpoints/`` is three files:
+
+    step_000000s.safetensors  model weights (the unwrapped model's state dict, CPU tensors)
+    step_000000s.state.pt     optimiser, scheduler, RNG and data-position state: tensors and plain containers,
+                              read back only with ``torch.load(weights_only=True)``
+    step_000000s.json         sidecar: step, config_hash, git_hash, time, the resolved config, file names
+
+plus ``latest``, a text file naming the newest one. Each file is written to a temporary name in the same
+directory, fsynced and renamed over its final name (``os.replace`` is atomic on POSIX); the sidecar is written
+last and is what makes a checkpoint exist, so a crash mid-save leaves the previous checkpoint the latest
+complete one. Older checkpoints beyond ``keep_last`` are removed sidecar first, for the same reason.
+"""
+
+from __future__ import annotations
+
+import datetime
+import functools
+import io
+import json
+import os
+import pickle
+import re
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save
+
+FORMAT_VERSION = 1
+LATEST = "latest"
+_NAME = re.compile(r"^step_(\d{7,})\.json$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete, or not safe to load."""
+
+
+@dataclass
+class Checkpoint:
+    step: int
+    weights: dict[str, torch.Tensor]
+    state: dict
+    meta: dict
+    path: Path  # the .safetensors file
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # platforms whose directories cannot be opened: the rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old file or the complete new one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_dir(path.parent)
+
+
+def atomic_write_json(path: Path, obj: object) -> None:
+    atomic_write(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+@functools.lru_cache(maxsize=1)
+def git_hash() -> str:
+    """``git rev-parse HEAD`` of the source tree (``-dirty`` if tracked files changed), else "unknown"."""
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip()
+
+    try:
+        head = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def _cpu_tensors(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    # safetensors stores each tensor's own storage: no views of a shared buffer, no device tensors.
+    return {k: v.detach().to("cpu", copy=True).contiguous() for k, v in state.items()}
+
+
+def save_checkpoint(directory: Path, step: int, weights: dict[str, torch.Tensor], state: dict, meta: dict,
+                    keep_last: int) -> Path:
+    """Write checkpoint ``step`` atomically, point ``latest`` at it, prune to ``keep_last``; returns the
+    .safetensors path. ``meta`` (JSON-serialisable) goes into the sidecar with the step, time and git hash."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = f"step_{step:07d}"
+    weights_path, state_path = directory / f"{stem}.safetensors", directory / f"{stem}.state.pt"
+    atomic_write(weights_path, save(_cpu_tensors(weights), metadata={"step": str(step)}))
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    atomic_write(state_path, buf.getvalue())
+    sidecar = {**meta, "step": step, "format": FORMAT_VERSION, "git_hash": git_hash(),
+               "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               "weights": weights_path.name, "state": state_path.name}
+    atomic_write_json(directory / f"{stem}.json", sidecar)
+    atomic_write(directory / LATEST, f"{stem}\n".encode())
+    for old in complete_checkpoints(directory)[:-keep_last]:
+        for suffix in (".json", ".safetensors", ".state.pt"):  # sidecar first: never a half-visible checkpoint
+            (directory / f"step_{old:07d}{suffix}").unlink(missing_ok=True)
+    return weights_path
+
+
+def complete_checkpoints(directory: Path) -> list[int]:
+    """Steps of the checkpoints in ``directory`` whose three files all exist, ascending."""
+    steps = []
+    for p in Path(directory).glob("step_*.json"):
+        m = _NAME.match(p.name)
+        stem = p.with_suffix("")
+        if m and stem.with_suffix(".safetensors").exists() and stem.with_suffix(".state.pt").exists():
+            steps.append(int(m.group(1)))
+    return sorted(steps)
+
+
+def find_latest(directory: Path) -> Path | None:
+    """The .safetensors of the checkpoint ``latest`` names, or of the newest complete one if ``latest`` is
+    missing or stale; None if there is none. ``directory``: a run directory or its ``checkpoints/``."""
+    directory = Path(directory)
+    if (directory / "checkpoints").is_dir():
+        directory = directory / "checkpoints"
+    steps = complete_checkpoints(directory)
+    pointer = directory / LATEST
+    if pointer.exists():
+        name = pointer.read_text().strip()
+        m = re.fullmatch(r"step_(\d{7,})", name)
+        if m and int(m.group(1)) in steps:
+            return directory / f"{name}.safetensors"
+    return directory / f"step_{steps[-1]:07d}.safetensors" if steps else None
+
+
+def load_weights(path: str | Path) -> dict[str, torch.Tensor]:
+    """A state dict from ``.safetensors``, or from a ``torch.save`` file read with ``weights_only=True``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such file")
+    if path.suffix == ".safetensors":
+        try:
+            return load_file(str(path))
+        except (SafetensorError, OSError) as err:
+            raise CheckpointError(f"{path}: not a readable safetensors file ({err})") from None
+    state = safe_torch_load(path)
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{path}: not a state dict of tensors")
+    return state
+
+
+def safe_torch_load(path: str | Path) -> object:
+    """``torch.load(path, weights_only=True)``: tensors and plain containers only; a pickle that would build
+    other objects (and could run code while doing so) is refused with ``CheckpointError``."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"refusing to load {path}: it is a pickle that holds more than tensors and plain "
+                              f"containers, and unpickling it could execute code (torch.load weights_only=True "
+                              f"rejected it: {first})") from None
+    except (RuntimeError, EOFError, OSError) as err:
+        raise CheckpointError(f"{path}: not a readable torch.save file ({err})") from None
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Load a checkpoint from its .safetensors / .json path, its ``checkpoints/`` directory or its run
+    directory (the latest complete checkpoint)."""
+    path = Path(path)
+    if path.is_dir():
+        found = find_latest(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no complete checkpoint")
+        path = found
+    stem = path.with_name(path.name.split(".")[0])
+    sidecar = stem.with_suffix(".json")
+    if not sidecar.exists():
+        raise CheckpointError(f"{path}: no sidecar {sidecar.name}; the checkpoint is incomplete")
+    meta = json.loads(sidecar.read_text())
+    weights = load_weights(stem.with_suffix(".safetensors"))
+    state = safe_torch_load(stem.with_suffix(".state.pt"))
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{stem}.state.pt: expected a dict of training state")
+    return Checkpoint(int(meta["step"]), weights, state, meta, stem.with_suffix(".safetensors"))

@@ -1,0 +1,190 @@
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+
+import pytest
+import torch
+from torch.utils.data import Dataset, default_collate
+
+from driveworld import keys
+from driveworld.config import from_yaml
+from driveworld.pretrain import build_model, run_pretrain
+from driveworld.train.checkpoint import complete_checkpoints, load_checkpoint
+from driveworld.train.logging import read_metrics
+from driveworld.train.loop import TrainingDiverged, checkpoint_backbone_blocks, train
+from driveworld.train.numerics import resolve_amp
+from driveworld.train.optim import build_optimizer, build_scheduler, lr_factor, parameter_groups
+from driveworld.train.sampler import SeededClips, ShardedBatchSampler
+from driveworld.train.step import train_step
+from tests.train.conftest import debug_config
+from tests.train.synthetic import SyntheticClips, synthetic_factory
+
+TIMING = {"clips_per_s"}
+
+
+def _history(out) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(out)]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """30 debug steps through the command's entry point."""
+    cfg = debug_config("train.steps=30", "train.eval_every=15", "train.ckpt_every=15")
+    out = tmp_path_factory.mktemp("run")
+    summary = run_pretrain(cfg, out, dataset_factory=synthetic_factory(4))
+    return cfg, out, summary
+
+
+def test_thirty_to_fifty_steps_lower_the_loss(full_run):
+    losses = [r["loss"] for r in read_metrics(full_run[1])]
+    assert len(losses) == 30 and all(math.isfinite(x) for x in losses)
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.8 * first, (first, last)
+
+
+def test_run_directory_contract(full_run):
+    cfg, out, summary = full_run
+    assert from_yaml((out / "config.yaml").read_text()) == cfg
+    records = read_metrics(out)
+    assert [r["step"] for r in records] == list(range(1, 31))
+    for key in ("loss", "kl", "occ", "occ_future", "action", "lr", "grad_norm", "clips_per_s", "epoch", "position"):
+        assert key in records[0], key
+    assert records[4]["epoch"] == 1 and records[4]["position"] == 0  # 4 clips, batch 1: 4 steps per epoch
+    assert "eval/occ_miou_t0" in records[14]
+    assert complete_checkpoints(out / "checkpoints") == [15, 30]
+    assert (out / "checkpoints" / "latest").read_text().strip() == "step_0000030"
+    assert any(p.name.startswith("events.out.tfevents") for p in (out / "tensorboard").iterdir())
+    metrics = json.loads((out / "eval.json").read_text())
+    assert metrics["step"] == 30 and metrics["split"] == "val"
+    assert summary["eval"] == {k: v for k, v in metrics.items() if k not in ("step", "split")}
+    assert {"val_loss", "occ_miou_t0", "occ_iou_t0", "occ_miou_t+1", "occ_miou_t+2"} <= set(metrics)
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_pretrain(cfg, out, dataset_factory=synthetic_factory(4))
+
+
+class _SignalAt(Dataset):
+    """Sends this process SIGTERM when the ``at``-th clip is loaded (as a scheduler's preemption would)."""
+
+    def __init__(self, clips: Dataset, at: int) -> None:
+        self.clips, self.at, self.loads = clips, at, 0
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, index: int) -> dict:
+        self.loads += 1
+        if self.loads == self.at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return self.clips[index]
+
+
+def test_resume_repeats_the_uninterrupted_run(tmp_path, clips):
+    cfg = debug_config("train.steps=11", "train.ckpt_every=4")  # 8 clips: crosses an epoch boundary
+    straight = train(build_model(cfg), clips, default_collate, cfg, tmp_path / "a")
+    first = train(build_model(cfg), _SignalAt(clips, 6), default_collate, cfg, tmp_path / "b")
+    assert first.status == "interrupted" and first.step == 6
+    assert load_checkpoint(tmp_path / "b").step == 6  # saved on the signal, not at the next ckpt_every
+    resumed = train(build_model(debug_config("train.steps=11", "train.ckpt_every=4", "train.seed=5")), clips,
+                    default_collate, cfg, tmp_path / "b", resume=True)
+    assert straight.status == resumed.status == "completed"
+    assert _history(tmp_path / "b") == _history(tmp_path / "a")
+    a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+    assert a.weights.keys() == b.weights.keys()
+    assert all(torch.equal(a.weights[k], b.weights[k]) for k in a.weights)
+
+
+def test_resume_refuses_a_different_run(tmp_path, clips):
+    cfg = debug_config("train.steps=2")
+    train(build_model(cfg), clips, default_collate, cfg, tmp_path)
+    other = debug_config("train.steps=4", "train.lr=0.01")
+    with pytest.raises(Exception, match="differs in train.lr"):
+        train(build_model(other), clips, default_collate, other, tmp_path, resume=True)
+
+
+def test_nonfinite_step_is_skipped_and_undone(clips):
+    cfg = debug_config()
+    model = build_model(cfg)
+    model.train()
+    optimizer = build_optimizer(model, cfg.train)
+    scheduler = build_scheduler(optimizer, cfg.train)
+    bad = default_collate([clips[0]])
+    bad[keys.IMAGES] = torch.full_like(bad[keys.IMAGES], float("nan"))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    out = train_step(model, [bad], optimizer, scheduler, grad_clip=35.0)
+    assert out.skipped and not optimizer.state
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # BN statistics too
+    out = train_step(model, [default_collate([clips[0]])], optimizer, scheduler, grad_clip=35.0)
+    assert not out.skipped and math.isfinite(float(out.metrics["loss"]))
+    assert not torch.equal(before["encoder.backbone.conv1.weight"], model.encoder.backbone.conv1.weight)
+
+
+def test_nan_clips_are_skipped_and_counted(tmp_path):
+    cfg = debug_config("train.steps=8", "train.ckpt_every=0")
+    result = train(build_model(cfg), SyntheticClips(cfg.model, 8, nan_clips=(3,)), default_collate, cfg, tmp_path)
+    records = read_metrics(tmp_path)
+    assert result.status == "completed" and result.skipped_steps == 1  # clip 3 is in one step of the epoch
+    assert [r["skipped"] for r in records].count(True) == 1 and records[-1]["skipped_steps"] == 1
+    assert math.isfinite(records[-1]["loss"])
+
+
+def test_abort_after_max_bad_steps(tmp_path):
+    cfg = debug_config("train.steps=10", "train.max_bad_steps=3")
+    with pytest.raises(TrainingDiverged, match=r"NaN/Inf in 3 consecutive steps \(1..3\)"):
+        train(build_model(cfg), SyntheticClips(cfg.model, 4, nan_clips=range(4)), default_collate, cfg, tmp_path)
+    assert len(read_metrics(tmp_path)) == 3
+
+
+def test_activation_checkpointing_and_bf16(tmp_path, clips):
+    cfg = debug_config("train.steps=2", "train.ckpt_every=0")
+    model = build_model(cfg)
+    assert checkpoint_backbone_blocks(model) == 8  # ResNet-18: 2 blocks x 4 stages
+    train(model, clips, default_collate, cfg, tmp_path / "ckpt")
+    train(build_model(cfg), clips, default_collate, cfg, tmp_path / "plain")
+    assert [r["loss"] for r in read_metrics(tmp_path / "ckpt")] == [r["loss"] for r in read_metrics(tmp_path / "plain")]
+    cpu = torch.device("cpu")
+    assert resolve_amp("fp32", cpu) is None and resolve_amp("bf16", cpu) == torch.bfloat16
+    bf16 = debug_config("train.steps=2", "train.amp=bf16")
+    train(build_model(bf16), clips, default_collate, bf16, tmp_path / "bf16")
+    assert all(math.isfinite(r["loss"]) for r in read_metrics(tmp_path / "bf16"))
+
+
+def test_schedule_and_weight_decay_groups():
+    assert lr_factor(0, 10, 100, 1 / 3, 1e-3) == pytest.approx(1 / 3)
+    assert lr_factor(10, 10, 100, 1 / 3, 1e-3) == pytest.approx(1.0)
+    assert lr_factor(55, 10, 100, 1 / 3, 1e-3) == pytest.approx(0.5 * (1 + 1e-3))
+    assert lr_factor(100, 10, 100, 1 / 3, 1e-3) == pytest.approx(1e-3)
+    decay, no_decay = parameter_groups(torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.BatchNorm1d(3)), 0.01)
+    assert [p.shape for p in decay["params"]] == [(3, 2)] and decay["weight_decay"] == 0.01
+    assert len(no_decay["params"]) == 3 and no_decay["weight_decay"] == 0.0
+
+
+def test_sampler_shards_one_global_order():
+    single = iter(ShardedBatchSampler(10, batch_size=2, grad_accum=2, seed=3))
+    ranks = [iter(ShardedBatchSampler(10, batch_size=2, rank=r, world_size=2, seed=3)) for r in range(2)]
+    for _ in range(6):  # 2 steps per epoch: 3 epochs
+        assert [next(single), next(single)] == [next(ranks[0]), next(ranks[1])]
+    full = ShardedBatchSampler(10, batch_size=2, seed=3)
+    it = iter(full)
+    head = [next(it) for _ in range(12)]
+    resumed = iter(ShardedBatchSampler(10, batch_size=2, seed=3, start_step=7))
+    assert [next(resumed) for _ in range(5)] == head[7:]
+    epoch0 = [i for batch in head[:5] for _, i, _ in batch]
+    assert len(set(epoch0)) == 10 and full.position(7) == (1, 2)
+    with pytest.raises(ValueError, match="fewer than one global batch"):
+        ShardedBatchSampler(3, batch_size=2, world_size=2)
+
+
+def test_seeded_clips_seed_the_load_and_pass_epoch_keys():
+    class Keys(Dataset):
+        def __len__(self) -> int:
+            return 4
+
+        def __getitem__(self, key):
+            return {"key": key, "noise": torch.rand(())}
+
+    a, b = SeededClips(Keys())[(2, 1, 99)], SeededClips(Keys(), epoch_keys=True)[(2, 1, 99)]
+    assert a["key"] == 1 and b["key"] == (2, 1)
+    assert torch.equal(a["noise"], b["noise"])  # the same clip seed, the same draws, in any process
