@@ -1,0 +1,364 @@
+"""Fast paths against their references, and our modules against published peers at the peers' settings.
+
+* BEV pooling: the model's path (frustum -> pillar indices precomputed while the rig repeats, one gather and
+  one ``index_add``) against ``naive_bev_pool`` (geometry recomputed every call, the full depth x context outer
+  product of every frustum point scattered, out-of-grid points into a dump row), and ``prototype_bev_pool``, a
+  proposed model change: the same forward with an explicit backward (see ``_FixedGeometryPool``).
+* ``compare_sca``: memory of the BEVFormer-style layer whole against ``chunked_sca_layer`` (a proposed change).
+* ``compare_lss``: our encoder (neck + LSS view transform) at lift-splat-shoot's setting.
+* ``compare_rssm``: our MSSM at MILE's RSSM sizes against ``MinimalRSSM``, a reference written to those sizes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from driveworld.losses import balanced_kl, gaussian_kl
+from driveworld.models.build import EncoderConfig, build_encoder
+from driveworld.models.encoder import BEVEncoder
+from driveworld.models.mssm import MSSM, Gaussian
+from driveworld.models.neck import FPNNeck
+from driveworld.models.view_transform import (
+    BEVGrid,
+    LiftSplatShoot,
+    PoolGeometry,
+    SpatialCrossAttention,
+    bev_pool,
+    frustum_points,
+    project_references,
+    scale_intrinsics,
+)
+
+from .peak import DTYPES, PeakMemory, median, time_calls, time_interleaved
+from .step import autocast, nuscenes_rig
+
+
+def naive_bev_pool(depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
+                   depths: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
+    """Reference LSS pooling. depth (B, N, D, h, w), context (B, N, C, h, w), feature-scale intrinsics
+    (B, N, 3, 3), cam2ego (B, N, 4, 4), bin depths (D,) -> (B, C, Y, X) in context's dtype, accumulated in
+    float32 as ``bev_pool``."""
+    b, n, d, h, w = depth.shape
+    c = context.shape[2]
+    points = frustum_points(intrinsics, cam2ego, (h, w), depths).reshape(b, -1, 3)
+    ix = torch.floor((points[..., 0] - grid.x_range[0]) / grid.dx).long()
+    iy = torch.floor((points[..., 1] - grid.y_range[0]) / grid.dy).long()
+    z = points[..., 2]
+    valid = ((ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)
+             & (z >= grid.z_range[0]) & (z < grid.z_range[1]))
+    cells = grid.ny * grid.nx
+    batch = torch.arange(b, device=depth.device)[:, None]
+    rank = torch.where(valid, batch * cells + iy * grid.nx + ix, b * cells)  # b * cells: the dump row
+    src = depth.float()[:, :, :, None] * context.float()[:, :, None]  # (B, N, D, C, h, w)
+    src = src.permute(0, 1, 2, 4, 5, 3).reshape(-1, c)
+    bev = src.new_zeros(b * cells + 1, c).index_add_(0, rank.reshape(-1), src)[:-1]
+    return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
+
+
+class _FixedGeometryPool(torch.autograd.Function):
+    """pillars[r] = sum over points p of pillar r of depth[point[p]] * feat[pixel[p]], float32.
+
+    Autograd's backward of the model's two gathers is ``index_put_`` with accumulation, which runs serially on
+    CPU; here both gradients are one gather and one ``index_add_`` each (BEVPoolv2's idea without a kernel).
+    """
+
+    @staticmethod
+    def forward(ctx, depth: torch.Tensor, feat: torch.Tensor, point: torch.Tensor, pixel: torch.Tensor,
+                ranks: torch.Tensor, num_pillars: int) -> torch.Tensor:
+        ctx.save_for_backward(depth, feat, point, pixel, ranks)
+        src = feat.index_select(0, pixel).float() * depth.index_select(0, point).float()[:, None]
+        return src.new_zeros(num_pillars, feat.shape[1]).index_add_(0, ranks, src)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        depth, feat, point, pixel, ranks = ctx.saved_tensors
+        per_point = grad.index_select(0, ranks)
+        d = depth.index_select(0, point).float()
+        grad_depth = grad.new_zeros(depth.shape).index_add_(
+            0, point, (per_point * feat.index_select(0, pixel).float()).sum(1))
+        grad_feat = grad.new_zeros(feat.shape).index_add_(0, pixel, per_point * d[:, None])
+        return grad_depth.to(depth.dtype), grad_feat.to(feat.dtype), None, None, None, None
+
+
+def pixel_index(geometry: PoolGeometry, shape: tuple[int, ...]) -> torch.Tensor:
+    """Flat (b, n, v, u) pixel of every pooled point: in the proposed model change it is part of the cached
+    geometry instead of being recomputed per call."""
+    b, n, d, _, h, w = shape
+    p = geometry.point_index
+    return torch.div(p, d * h * w, rounding_mode="floor") * (h * w) + p % (h * w)
+
+
+def prototype_bev_pool(depth: torch.Tensor, context: torch.Tensor, geometry: PoolGeometry, pixel: torch.Tensor,
+                       grid: BEVGrid) -> torch.Tensor:
+    """``bev_pool``'s contract with ``_FixedGeometryPool``: (B, N, D, h, w), (B, N, C, h, w) -> (B, C, Y, X)."""
+    b, c = depth.shape[0], context.shape[2]
+    feat = context.permute(0, 1, 3, 4, 2).reshape(-1, c)
+    bev = _FixedGeometryPool.apply(depth.reshape(-1), feat, geometry.point_index, pixel, geometry.ranks,
+                                   b * grid.ny * grid.nx)
+    return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
+
+
+def bench_pooling(inputs: dict, device: torch.device, repeats: int = 10) -> dict[str, float]:
+    """Forward + backward seconds of the three poolings on the captured shapes and geometry of a training step
+    (random depth and context), and the largest output deviation from the naive reference."""
+    b, n, d, c, h, w = inputs["shape"]
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(b, n, d, h, w, generator=g).softmax(2).to(device, inputs["dtype"]).requires_grad_()
+    context = torch.randn(b, n, c, h, w, generator=g).to(device, inputs["dtype"]).requires_grad_()
+    geometry, grid = inputs["geometry"], inputs["grid"]
+    pixel = pixel_index(geometry, inputs["shape"])
+    runs: dict[str, Callable[[], torch.Tensor]] = {
+        "naive": lambda: naive_bev_pool(depth, context, inputs["intrinsics"], inputs["cam2ego"],
+                                        inputs["depths"], grid),
+        "model": lambda: bev_pool(depth, context, geometry, grid),
+        "prototype": lambda: prototype_bev_pool(depth, context, geometry, pixel, grid),
+    }
+    reference = runs["naive"]().float()  # every path rounds to the input dtype last, so equal means equal
+    out: dict[str, float] = {"points": float(b * n * d * h * w), "pooled_points": float(geometry.ranks.numel())}
+
+    def fwd_bwd(run: Callable[[], torch.Tensor]) -> Callable[[], None]:
+        def call() -> None:
+            depth.grad = context.grad = None
+            run().float().sum().backward()
+        return call
+
+    seconds = time_interleaved({name: fwd_bwd(run) for name, run in runs.items()}, device, repeats)
+    for name, run in runs.items():
+        out[f"{name}_s"] = seconds[name]
+        out[f"{name}_max_abs_diff"] = (run().float() - reference).abs().max().item()
+    out["model_speedup_vs_naive"] = out["naive_s"] / out["model_s"]
+    out["prototype_speedup_vs_model"] = out["model_s"] / out["prototype_s"]
+    return out
+
+
+# ------------------------------------------------------------------------------- BEVFormer-style sampling
+def _sample_and_weigh(value: torch.Tensor, grid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(M, C, h, w) maps, (M, Q, K, 2) sampling grid, (M, Q, K) weights -> (M, C, Q) weighted sums."""
+    return torch.einsum("mcqk,mqk->mcq", F.grid_sample(value, grid, align_corners=False), weight)
+
+
+def chunked_sca_layer(layer: nn.Module, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
+                      visible: torch.Tensor, chunk: int = 1) -> torch.Tensor:
+    """A ``SpatialCrossAttention`` layer's forward, sampling ``chunk`` feature maps at a time, each under
+    activation checkpointing: the (B * N, C, Q, K) samples never exist at once (31 GB at the paper setting: 24
+    maps of 256 channels, 40 000 queries, 32 points), only one chunk's, in forward and again in backward. Same
+    arguments and result as the layer; the proposed model change is these lines in place of its
+    ``grid_sample`` + ``einsum``."""
+    b, q, c = query.shape
+    n, h, w = value.shape[1], value.shape[3], value.shape[4]
+    k = layer.num_heights * layer.num_points
+    offsets = layer.offsets(query).view(b, 1, q, layer.num_heights, layer.num_points, 2)
+    attn = layer.weights(query).view(b, 1, q, k).softmax(dim=-1)
+    loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
+    grid = (loc + 0.5) / loc.new_tensor([w, h]) * 2 - 1
+    mask = visible[..., None].expand(b, n, q, layer.num_heights, layer.num_points).reshape(b, n, q, k)
+    weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
+    maps = value.flatten(0, 1)
+    per_camera = torch.cat([checkpoint(_sample_and_weigh, maps[i:i + chunk], grid[i:i + chunk],
+                                       weight[i:i + chunk], use_reentrant=False)
+                            for i in range(0, b * n, chunk)]).view(b, n, c, q)
+    cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)
+    agg = per_camera.sum(dim=1) / cameras[:, None]
+    query = layer.norm1(query + layer.proj(agg.transpose(1, 2)))
+    return layer.norm2(query + layer.ffn(query))
+
+
+def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, cameras: int = 6,
+                feature_hw: tuple[int, int] = (56, 100), heights: int = 4, points: int = 8,
+                repeats: int = 2) -> dict[str, object]:
+    """Peak memory and seconds of forward + backward of one paper-preset SCA layer (one frame of six cameras,
+    1/16 of 900 x 1600) whole and chunked per camera, on the nuScenes rig."""
+    grid = BEVGrid(nx=bev, ny=bev)
+    sca = SpatialCrossAttention(channels, grid, heights, points).to(device).train()
+    layer = sca.layers[0]
+    nn.init.normal_(layer.offsets.weight, std=0.01)  # non-trivial offsets and weights, so the paths can differ
+    nn.init.normal_(layer.weights.weight, std=0.01)
+    intrinsics, cam2ego = nuscenes_rig(cameras, (900, 1600))
+    k = scale_intrinsics(intrinsics, 16)[None].to(device)
+    ref, visible = project_references(sca.references, k, cam2ego[None].to(device), feature_hw)
+    g = torch.Generator().manual_seed(0)
+    value = torch.randn(1, cameras, channels, *feature_hw, generator=g).to(device).requires_grad_()
+    query = sca.queries.weight[None]
+    runs = {"whole": lambda: layer(query, value, ref, visible),
+            "chunked": lambda: chunked_sca_layer(layer, query, value, ref, visible)}
+    memory = PeakMemory(device)
+    out: dict[str, object] = {"setting": {"bev": [bev, bev], "channels": channels, "cameras": cameras,
+                                          "feature_hw": list(feature_hw), "points": heights * points}}
+    results = {}
+    for name, run in runs.items():
+        def fwd_bwd(run: Callable[[], torch.Tensor] = run) -> torch.Tensor:
+            layer.zero_grad(set_to_none=True)
+            value.grad = None
+            result = run()
+            result.square().mean().backward()
+            return result.detach()
+
+        results[name] = fwd_bwd()
+        memory.reset()
+        base = memory.current_gb()
+        seconds = median(time_calls(fwd_bwd, device, repeats, warmup=0))
+        out[name] = {"fwd_bwd_s": seconds, "peak_gb": memory.peak_gb() - base}
+    out["max_abs_diff"] = (results["whole"] - results["chunked"]).abs().max().item()
+    return out
+
+
+# --------------------------------------------------------------------------------------- lift-splat-shoot
+LSS_GRID = BEVGrid(x_range=(-50.0, 50.0), y_range=(-50.0, 50.0), z_range=(-10.0, 10.0), nx=200, ny=200)
+
+
+class EfficientNetTrunk(nn.Module):
+    """torchvision EfficientNet-b0 (random init) as LSS uses it: stride-16 (112 ch) and stride-32 (320 ch)
+    features, in our backbone's list-of-levels interface so ``FPNNeck`` fuses them."""
+
+    out_channels = (112, 320)
+    out_strides = (16, 32)
+
+    def __init__(self) -> None:
+        super().__init__()
+        features = torchvision.models.efficientnet_b0(weights=None).features
+        self.to_16, self.to_32 = features[:6], features[6:8]
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        s16 = self.to_16(x)
+        return [s16, self.to_32(s16)]
+
+
+def lss_encoder(trunk: str, channels: int = 64, depth_bins: tuple[float, float, float] = (4.0, 45.0, 1.0),
+                grid: BEVGrid = LSS_GRID) -> BEVEncoder:
+    """Our encoder at stride 16 with C = 64 and LSS's depth bins on ``trunk`` "efficientnet_b0" or "resnet18"."""
+    if trunk == "resnet18":
+        return build_encoder(EncoderConfig(depth=18, channels=channels, stride=16, depth_bins=depth_bins), grid)
+    if trunk != "efficientnet_b0":
+        raise ValueError(f"trunk must be 'efficientnet_b0' or 'resnet18', got {trunk!r}")
+    backbone = EfficientNetTrunk()
+    neck = FPNNeck(backbone.out_channels, backbone.out_strides, channels, 16)
+    return BEVEncoder(backbone, neck, LiftSplatShoot(channels, channels, grid, depth_bins), 16)
+
+
+def compare_lss(device: torch.device, image_size: tuple[int, int] = (128, 352), num_cameras: int = 6,
+                batch_size: int = 1, trunks: tuple[str, ...] = ("efficientnet_b0", "resnet18"),
+                grid: BEVGrid = LSS_GRID, repeats: int = 5) -> dict[str, object]:
+    """Forward + backward seconds (fp32) of encoder + 1x1 BEV head + BCE, per trunk, at LSS's setting."""
+    intrinsics, cam2ego = nuscenes_rig(num_cameras, image_size)
+    images = torch.randn(batch_size, num_cameras, 3, *image_size, device=device)
+    k = intrinsics.expand(batch_size, -1, -1, -1).to(device)
+    e = cam2ego.expand(batch_size, -1, -1, -1).to(device)
+    target = (torch.rand(batch_size, 1, grid.ny, grid.nx, device=device) > 0.9).float()
+    results: dict[str, object] = {"setting": {"cameras": num_cameras, "image_size": list(image_size),
+                                              "depth_bins_m": [4.0, 45.0, 1.0], "bev": [grid.ny, grid.nx],
+                                              "cell_m": grid.dx, "batch_size": batch_size, "dtype": "fp32"}}
+    runs = {}
+    for trunk in trunks:
+        torch.manual_seed(0)
+        encoder = lss_encoder(trunk, grid=grid).to(device).train()
+        head = nn.Conv2d(64, 1, 1).to(device)
+
+        def fwd_bwd(encoder: BEVEncoder = encoder, head: nn.Module = head) -> None:
+            encoder.zero_grad(set_to_none=True)
+            F.binary_cross_entropy_with_logits(head(encoder(images, k, e)), target).backward()
+
+        runs[trunk] = fwd_bwd
+        results[trunk] = {"params_m": sum(p.numel() for p in encoder.parameters()) / 1e6}
+    for trunk, seconds in time_interleaved(runs, device, repeats).items():
+        results[trunk]["fwd_bwd_s"] = seconds
+    return results
+
+
+# ------------------------------------------------------------------------------------------------- RSSM
+class MinimalRSSM(nn.Module):
+    """Reference recurrent state-space model at MILE's sizes: s_{t-1} -> linear -> GRU(h), actions embedded to
+    64-d, prior MLP(h, a) and posterior MLP(h, x, a) -> diagonal Gaussians with std = softplus + min_std.
+
+    forward: embeddings (B, T, E), actions (B, T, A) -> sum over t of the mean KL(posterior || prior).
+    """
+
+    def __init__(self, embed_dim: int, hidden_dim: int, state_dim: int, action_dim: int = 2,
+                 action_embed: int = 64, min_std: float = 0.1) -> None:
+        super().__init__()
+        self.hidden_dim, self.state_dim, self.min_std = hidden_dim, state_dim, min_std
+        self.pre_gru = nn.Sequential(nn.Linear(state_dim, hidden_dim), nn.LeakyReLU())
+        self.gru = nn.GRUCell(hidden_dim, hidden_dim)
+        self.prior_action = nn.Sequential(nn.Linear(action_dim, action_embed), nn.LeakyReLU())
+        self.posterior_action = nn.Sequential(nn.Linear(action_dim, action_embed), nn.LeakyReLU())
+        prior_in, post_in = hidden_dim + action_embed, hidden_dim + embed_dim + action_embed
+        self.prior = nn.Sequential(nn.Linear(prior_in, prior_in), nn.LeakyReLU(), nn.Linear(prior_in, 2 * state_dim))
+        self.posterior = nn.Sequential(nn.Linear(post_in, post_in), nn.LeakyReLU(),
+                                       nn.Linear(post_in, 2 * state_dim))
+
+    def _gaussian(self, out: torch.Tensor) -> Gaussian:
+        mean, raw = out.chunk(2, dim=-1)
+        return Gaussian(mean, F.softplus(raw) + self.min_std)
+
+    def forward(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        b, steps = embeddings.shape[:2]
+        h = embeddings.new_zeros(b, self.hidden_dim)
+        s = embeddings.new_zeros(b, self.state_dim)
+        kl = embeddings.new_zeros(())
+        for t in range(steps):
+            a = actions[:, t - 1] if t else torch.zeros_like(actions[:, 0])
+            h = self.gru(self.pre_gru(s), h)
+            prior = self._gaussian(self.prior(torch.cat([h, self.prior_action(a)], -1)))
+            post = self._gaussian(self.posterior(torch.cat([h, embeddings[:, t], self.posterior_action(a)], -1)))
+            s = post.sample()
+            kl = kl + gaussian_kl(post, prior).mean()
+        return kl
+
+
+def _mssm_kl(mssm: MSSM, embeddings: torch.Tensor, actions: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+    """Observe every step (as the reference does) and sum Eq. 3's balanced KL with free nats."""
+    b, steps = embeddings.shape[:2]
+    state = mssm.initial(b, embeddings.device)
+    reset = torch.ones(b, dtype=torch.bool, device=embeddings.device)
+    kl = embeddings.new_zeros(())
+    for t in range(steps):
+        a = actions[:, t - 1] if t else torch.zeros_like(actions[:, 0])
+        state, post, prior = mssm.observe(embeddings[:, t], a, state, reset=reset if t == 0 else None,
+                                          velocity=velocity[:, t] if mssm.mln is not None else None)
+        kl = kl + balanced_kl(post, prior, 0.75, 1.0).mean()
+    return kl
+
+
+def compare_rssm(device: torch.device, hidden_dim: int = 1024, state_dim: int = 512, embed_dim: int = 512,
+                 batch_size: int = 4, steps: int = 8, dtypes: tuple[str, ...] = ("fp32", "bf16"),
+                 repeats: int = 9) -> dict[str, object]:
+    """Forward + backward seconds (KL loss) of the reference and of our MSSM with and without the Dynamic
+    Memory Bank and MLN (without both it is the RSSM row of Tab. 1). The MSSM's BEV embedding net is skipped:
+    both models get the same x_t."""
+    g = torch.Generator().manual_seed(0)
+    embeddings = torch.randn(batch_size, steps, embed_dim, generator=g).to(device)
+    actions = torch.randn(batch_size, steps, 2, generator=g).to(device)
+    velocity = torch.randn(batch_size, steps, 16, 2, generator=g).to(device)
+    torch.manual_seed(0)
+    models: dict[str, tuple[nn.Module, Callable[[nn.Module], torch.Tensor]]] = {
+        "reference_rssm": (MinimalRSSM(embed_dim, hidden_dim, state_dim), lambda m: m(embeddings, actions)),
+        "mssm": (MSSM(8, (4, 4), embed_dim=embed_dim, hidden_dim=hidden_dim, state_dim=state_dim, num_objects=16),
+                 lambda m: _mssm_kl(m, embeddings, actions, velocity)),
+        "mssm_no_dmb_mln": (MSSM(8, (4, 4), embed_dim=embed_dim, hidden_dim=hidden_dim, state_dim=state_dim,
+                                 dmb=False, mln=False), lambda m: _mssm_kl(m, embeddings, actions, velocity)),
+    }
+    unknown = set(dtypes) - set(DTYPES)
+    if unknown:
+        raise ValueError(f"dtypes must be among {sorted(DTYPES)}, got {sorted(unknown)}")
+    results: dict[str, object] = {"setting": {"hidden": hidden_dim, "state": state_dim, "embed": embed_dim,
+                                              "batch_size": batch_size, "steps": steps}}
+    runs = {}
+    for name, (model, loss_fn) in models.items():
+        model = model.to(device).train()
+        results[name] = {"params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+        for dtype in dtypes:
+            def fwd_bwd(model: nn.Module = model, loss_fn: Callable = loss_fn, dtype: str = dtype) -> None:
+                model.zero_grad(set_to_none=True)
+                with autocast(device, dtype):
+                    loss = loss_fn(model)
+                loss.backward()
+
+            runs[name, dtype] = fwd_bwd
+    for (name, dtype), seconds in time_interleaved(runs, device, repeats).items():
+        results[name][f"{dtype}_s"] = seconds
+    return results

@@ -1,0 +1,157 @@
+"""What this machine can do: matmul and convolution micro-benchmarks (the MFU denominator), timing and memory.
+
+MFU here is achieved FLOP/s over the *measured* peak of the same process on the same device, not a datasheet
+number: on a shared 2-core VM the datasheet says nothing about the cycles we actually get. The peak of a dtype
+is the faster of a large square matmul and a ResNet-like 3x3 convolution, both in the layout the model uses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import re
+import statistics
+import time
+from collections.abc import Callable, Hashable
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_calls(fn: Callable[[], object], device: torch.device, repeats: int, warmup: int = 2) -> list[float]:
+    """Seconds of each of ``repeats`` calls of ``fn`` after ``warmup`` untimed calls (device-synchronised)."""
+    for _ in range(warmup):
+        fn()
+    synchronize(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def time_interleaved(fns: dict[Hashable, Callable[[], object]], device: torch.device, repeats: int,
+                     warmup: int = 2) -> dict[Hashable, float]:
+    """Median seconds per call of each function, timed round-robin: on a shared machine a burst of someone
+    else's work then slows every candidate a little instead of one of them a lot."""
+    for fn in fns.values():
+        time_calls(fn, device, 0, warmup)
+    times: dict[Hashable, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            times[name] += time_calls(fn, device, 1, warmup=0)
+    return {name: median(t) for name, t in times.items()}
+
+
+def median(values: list[float]) -> float:
+    return statistics.median(values)
+
+
+def matmul_flops_per_s(device: torch.device, dtype: torch.dtype, n: int, repeats: int = 5) -> float:
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    return 2 * n**3 / median(time_calls(lambda: a @ b, device, repeats))
+
+
+def conv_flops_per_s(device: torch.device, dtype: torch.dtype, batch: int, channels: int, size: int,
+                     repeats: int = 5) -> float:
+    """A 3x3, stride 1 convolution as in a ResNet stage, NCHW as the model feeds it."""
+    x = torch.randn(batch, channels, size, size, device=device, dtype=dtype)
+    w = torch.randn(channels, channels, 3, 3, device=device, dtype=dtype)
+    flops = 2 * batch * channels * channels * 9 * size * size
+    return flops / median(time_calls(lambda: F.conv2d(x, w, padding=1), device, repeats))
+
+
+def measure_peaks(device: torch.device, dtypes: tuple[str, ...] = ("fp32", "bf16"),
+                  quick: bool = False) -> dict[str, dict[str, float]]:
+    """FLOP/s of the matmul and conv micro-benchmarks per dtype and their max, the ``peak``.
+
+    ``quick`` uses small problems (tests, the debug preset): fast, but they under-estimate the peak.
+    """
+    if device.type == "cuda":
+        n, conv = (2048, (16, 128, 32)) if quick else (8192, (64, 256, 56))
+    else:
+        n, conv = (1024, (4, 128, 32)) if quick else (2048, (8, 256, 56))
+    peaks = {}
+    with torch.no_grad():
+        for name in dtypes:
+            dtype = DTYPES[name]
+            mm = matmul_flops_per_s(device, dtype, n)
+            cv = conv_flops_per_s(device, dtype, *conv)
+            peaks[name] = {"matmul": mm, "conv": cv, "peak": max(mm, cv)}
+    return peaks
+
+
+class PeakMemory:
+    """Peak memory of a code region, in GB.
+
+    CUDA: ``torch.cuda.max_memory_allocated`` (tensors only). CPU: the process's resident-set high-water mark
+    (VmHWM), reset by writing 5 to /proc/self/clear_refs (Linux >= 4.0); it includes the interpreter and the
+    torch libraries (~0.5-1 GB), which is what a user's machine must hold too. Where /proc is missing
+    (macOS), ``peak_gb`` falls back to ``ru_maxrss``, which cannot be reset: the process-lifetime peak.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+
+    def reset(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+            return
+        # Hand freed heap back to the OS first (glibc keeps it resident otherwise), so a model measured earlier
+        # in this process does not raise the baseline of the next one.
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        clear = Path("/proc/self/clear_refs")
+        # A read-only /proc (some containers) leaves the high-water mark of the whole process.
+        if clear.exists():
+            with contextlib.suppress(OSError):
+                clear.write_text("5")
+
+    def peak_gb(self) -> float:
+        if self.device.type == "cuda":
+            return torch.cuda.max_memory_allocated(self.device) / 1e9
+        peak = _proc_status_gb("VmHWM")
+        if peak is not None:
+            return peak
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e9  # bytes on macOS
+
+    def current_gb(self) -> float:
+        """What is held now (CUDA tensors, CPU resident set): subtract it to get a region's own peak."""
+        if self.device.type == "cuda":
+            return torch.cuda.memory_allocated(self.device) / 1e9
+        return _proc_status_gb("VmRSS") or 0.0
+
+
+def _proc_status_gb(field: str) -> float | None:
+    status = Path("/proc/self/status")
+    match = re.search(rf"{field}:\s+(\d+) kB", status.read_text()) if status.exists() else None
+    return int(match.group(1)) * 1e3 / 1e9 if match else None
+
+
+def machine() -> dict[str, object]:
+    """What the numbers were measured on: device, threads, and the load average (other jobs skew timings)."""
+    info: dict[str, object] = {"device": str(default_device()), "torch": torch.__version__,
+                               "threads": torch.get_num_threads(), "cpus": os.cpu_count()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    if hasattr(os, "getloadavg"):
+        info["load_avg_1m"] = round(os.getloadavg()[0], 2)
+    return info
