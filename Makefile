@@ -16,7 +16,8 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests
-	OMP_NUM_THREADS=2 $(BIN)/python -m pytest -x -q tests
+	# PASSIVE: OpenMP threads that spin while waiting slow a 2-core machine down 5-20x when anything else runs.
+	OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest -x -q tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -113,12 +114,33 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    data = out / "world"
-    sim_args = argparse.Namespace(preset="tiny", scenes=4, seed=args.seed, out=str(data), overwrite=True,
-                                  version="v1.0-trainval", format="nuscenes", keyframes=None, size="128x352",
-                                  preview=str(Path(args.docs) / "images" / "sim_preview.png"), quiet=False)
-    return cmd_sim(sim_args)
+    """The README demo: world -> index -> pre-training -> fine-tuning (scratch and DriveWorld init) -> evaluation
+    -> gallery, at a size that finishes in minutes on 2 cores. Every step is an ordinary command."""
+    out, docs = Path(args.out), Path(args.docs)
+    world, index = out / "world", out / "world" / "index.npz"
+    steps = [
+        ["sim", "--preset", "tiny", "--scenes", str(args.scenes), "--seed", str(args.seed), "--out", str(world),
+         "--overwrite", "--preview", str(docs / "images" / "sim_preview.png")],
+        ["prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--occ", "occ3d", "--out", str(index)],
+        ["pretrain", "--preset", "cpu", "--data", str(index), "--out", str(out / "pretrain"), "--steps",
+         str(args.steps), "--seed", str(args.seed), "--set", "train.eval_every=0", "train.ckpt_every=1000000"],
+        ["finetune", "--preset", "cpu", "--data", str(index), "--init", "scratch", "--out", str(out / "ft_scratch"),
+         "--steps", str(args.steps), "--seed", str(args.seed), "--set", "train.eval_every=0"],
+        ["finetune", "--preset", "cpu", "--data", str(index), "--init", str(out / "pretrain"), "--out",
+         str(out / "ft_driveworld"), "--steps", str(args.steps), "--seed", str(args.seed), "--set",
+         "train.eval_every=0"],
+        ["visualize", str(out / "pretrain"), "--out", str(docs / "images" / "gallery")],
+    ]
+    for k, argv in enumerate(steps, 1):
+        print(f"[demo {k}/{len(steps)}] driveworld {' '.join(argv)}", flush=True)
+        if argv[0] in ("pretrain", "finetune"):  # the demo owns its run directories: start them afresh
+            shutil.rmtree(argv[argv.index("--out") + 1], ignore_errors=True)
+        code = main(argv)
+        if code != 0:
+            return code
+    print(f"demo finished: world {world}, runs under {out}, gallery {docs / 'images' / 'gallery'}; "
+          f"metrics in {out / 'ft_scratch' / 'eval.md'} and {out / 'ft_driveworld' / 'eval.md'}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -158,13 +180,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--docs", default="docs")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--scenes", type=int, default=4)
+    d.add_argument("--steps", type=int, default=60, help="pre-training and fine-tuning steps")
     d.set_defaults(func=cmd_demo)
 
+    from driveworld import finetune, pretrain, visualize
+    from driveworld.bench import cli as bench_cli
     from driveworld.data import bench as data_bench
     from driveworld.data import prepare
 
-    prepare.register(sub)
-    data_bench.register(sub)
+    for module in (prepare, data_bench, pretrain, finetune, visualize, bench_cli):
+        module.register(sub)
     return p
 
 

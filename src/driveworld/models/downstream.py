@@ -71,7 +71,7 @@ class DownstreamLossConfig:
 @dataclass
 class DownstreamConfig:
     """Fine-tuning setup. ``map_size``: (Y, X) of ``keys.MAP`` (None: the BEV grid's); ``init``: "scratch" or a
-    safetensors file for ``load_pretrained``."""
+    safetensors file for ``load_pretrained``; ``fraction``: share of the train scenes used (paper Tab. 2)."""
 
     tasks: tuple[str, ...] = TASKS
     channels: int = 64  # conv width of every head
@@ -84,6 +84,7 @@ class DownstreamConfig:
     use_ego_status: bool = False
     loss: DownstreamLossConfig = field(default_factory=DownstreamLossConfig)
     init: str = "scratch"
+    fraction: float = 1.0
 
     def __post_init__(self) -> None:
         self.tasks = tuple(self.tasks)

@@ -1,0 +1,214 @@
+"""``driveworld finetune`` and ``driveworld evaluate``: downstream tasks on the pre-trained encoder (paper Sec. 3.6).
+
+    driveworld finetune --preset cpu --data data/small --init runs/pre --tasks all --out runs/ft
+    driveworld finetune --preset cpu --data data/small --init scratch --fraction 0.75 --out runs/ft75
+    driveworld evaluate runs/ft                      # eval.json + eval.md (paper Tabs. 3-8 layout)
+
+``--init`` is "scratch", a DriveWorld or single-frame-occupancy run directory / checkpoint, or a file from
+``driveworld export-encoder``; only the encoder and the Task Prompt network transfer (the log lists loaded,
+missing and unexpected keys). ``--fraction F`` fine-tunes on the clips of a seeded F share of the train scenes
+(paper Tab. 2). Logging, checkpoints, resume and torchrun work as for ``driveworld pretrain``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from driveworld.config import ConfigError, RunConfig, apply_overrides, load_config
+from driveworld.data import DataError
+from driveworld.data.collate import collate_clips
+from driveworld.downstream_eval import evaluate, markdown_tables
+from driveworld.models.downstream import TASKS, DownstreamModel, build_downstream
+from driveworld.pretrain import add_pretrain_arguments, resolve_cli_config
+from driveworld.train import rng
+from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, find_latest, load_checkpoint
+from driveworld.train.distributed import barrier, init_distributed, shutdown
+from driveworld.train.loop import TrainingDiverged, to_device, train
+
+log = logging.getLogger(__name__)
+
+
+def _index_path(root: str) -> Path:
+    index = Path(root)
+    if index.is_dir():
+        if not (index / "index.npz").is_file():
+            raise ConfigError(f"{index} holds no index.npz: build one with `driveworld prepare --dataroot {index} "
+                              f"--out {index / 'index.npz'}`")
+        index = index / "index.npz"
+    return index
+
+
+def downstream_dataset(cfg: RunConfig, split: str) -> Dataset:
+    """Clips of ``split`` with everything the heads need: boxes for T+L frames, BEV map rasters over the model's
+    BEV grid, ego and agent futures; for "train", only the scenes kept by ``downstream.fraction``."""
+    from driveworld.data.dataset import ClipDataset
+
+    d, grid = cfg.data, cfg.model.grid
+    map_size = cfg.downstream.map_size or (grid.ny, grid.nx)
+    dataset = ClipDataset(_index_path(d.root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
+                          image_size=d.image_size, occ_size=d.occ_size, augment=False, split=split,
+                          seed=cfg.train.seed, map_size=map_size,
+                          map_range=(grid.x_range[0], grid.y_range[0], grid.x_range[1], grid.y_range[1]))
+    if split == "train":
+        keep_fraction(dataset, cfg.downstream.fraction, cfg.train.seed)
+    return dataset
+
+
+def keep_fraction(dataset, fraction: float, seed: int) -> None:
+    """Keep the clips of a seeded ``fraction`` of the dataset's scenes (whole scenes: clips of one scene overlap,
+    so splitting inside a scene would leak). At least one scene is kept."""
+    if not 0.0 < fraction <= 1.0:
+        raise ConfigError(f"downstream.fraction must be in (0, 1], got {fraction}")
+    scene_of = dataset.index.arrays["scene"]
+    scenes = sorted({int(scene_of[c]) for c in dataset.clips})
+    n = max(1, math.ceil(fraction * len(scenes)))
+    kept = {scenes[i] for i in np.random.default_rng(seed).permutation(len(scenes))[:n]}
+    dataset.clips = [c for c in dataset.clips if int(scene_of[c]) in kept]
+    log.info("fine-tuning on %d of %d train scenes (fraction %.2f): %d clips", n, len(scenes), fraction,
+             len(dataset.clips))
+
+
+def _score(model: DownstreamModel, cfg: RunConfig, split: str, device: torch.device) -> dict[str, float]:
+    try:
+        dataset = downstream_dataset(cfg, split)
+    except DataError as err:
+        log.warning("evaluating on the train split: %s", err)
+        split, dataset = "train", downstream_dataset(cfg, "train")
+    loader = DataLoader(dataset, batch_size=cfg.data.batch_size, shuffle=False, collate_fn=collate_clips,
+                        num_workers=cfg.data.num_workers)
+    model.eval()
+    with torch.no_grad():
+        metrics = evaluate(model, (to_device(b, device) for b in loader), cfg.downstream.tasks)
+    return {"split": split, "clips": len(dataset), **metrics}
+
+
+def _write_eval(out_dir: Path, metrics: dict, title: str) -> None:
+    atomic_write_json(out_dir / "eval.json", metrics)
+    numeric = {k: v for k, v in metrics.items() if isinstance(v, float)}
+    atomic_write(out_dir / "eval.md", (markdown_tables(numeric, title) + "\n").encode())
+
+
+def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
+    """Fine-tune the downstream model as ``cfg`` says into ``out_dir``; evaluate on "val" at the end."""
+    out_dir = Path(out_dir)
+    env = init_distributed(cfg.train.device)
+    try:
+        if not resume and find_latest(out_dir / "checkpoints") is not None:
+            raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
+                                  f"or choose another --out")
+        if env.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            from driveworld.config import to_yaml
+
+            atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+        dataset = downstream_dataset(cfg, "train")
+        init = cfg.downstream.init
+        if init != "scratch" and Path(init).is_dir():  # a run directory: its latest complete checkpoint
+            cfg = apply_overrides(cfg, [f"downstream.init={load_checkpoint(init).path}"])
+        rng.seed_all(cfg.train.seed)
+        model = build_downstream(cfg.model, cfg.downstream)
+        result = train(model, dataset, collate_clips, cfg, out_dir, env=env, resume=resume, epoch_keys=True)
+        metrics: dict = {}
+        if result.status == "completed" and env.is_main:
+            metrics = {"step": result.step, **_score(model, cfg, "val", env.device)}
+            _write_eval(out_dir, metrics, f"{Path(cfg.downstream.init).name or 'scratch'} init, {out_dir.name}")
+        barrier(env)
+    finally:
+        shutdown(env)
+    return {"rank": env.rank, "status": result.status, "step": result.step, "eval": metrics, "out_dir": str(out_dir)}
+
+
+def run_evaluate(ckpt: str | Path, data: str | None = None, out: str | Path | None = None,
+                 split: str = "val") -> dict:
+    """Score a fine-tuned run (directory or checkpoint) on ``split``; writes eval.json / eval.md to ``out``
+    (default: the run directory)."""
+    loaded = load_checkpoint(ckpt)
+    cfg = load_config_text(loaded.meta.get("config"), Path(ckpt))
+    if data is not None:
+        cfg = apply_overrides(cfg, [f"data.root={data}"])
+    cfg = apply_overrides(cfg, ["downstream.init=scratch"])
+    model = build_downstream(cfg.model, cfg.downstream)
+    missing, unexpected = model.load_state_dict(loaded.weights, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{loaded.path} is not a fine-tuned downstream model of this configuration: "
+                              f"{len(missing)} missing keys (e.g. {missing[:3]}), {len(unexpected)} unexpected")
+    metrics = {"checkpoint": str(loaded.path), "step": loaded.step, **_score(model, cfg, split, torch.device("cpu"))}
+    out_dir = Path(out) if out is not None else loaded.path.parent.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_eval(out_dir, metrics, f"step {loaded.step}")
+    return metrics
+
+
+def load_config_text(text: str | None, ckpt: Path) -> RunConfig:
+    """The run configuration stored with a checkpoint, else the run directory's config.yaml."""
+    if text:
+        from driveworld.config import from_yaml
+
+        return from_yaml(text)
+    for candidate in (ckpt / "config.yaml", ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml"):
+        if candidate.is_file():
+            return load_config(candidate)
+    raise CheckpointError(f"{ckpt}: no configuration stored with the checkpoint and no config.yaml beside it")
+
+
+# --- command line ------------------------------------------------------------------------------------------
+def _fail(err: BaseException, code: int) -> int:
+    print(f"driveworld: error: {err}", file=sys.stderr)
+    return code
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    try:
+        tasks = TASKS if args.tasks == "all" else tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+        unknown = sorted(set(tasks) - set(TASKS))
+        if unknown:
+            raise ConfigError(f"--tasks: unknown {unknown}; choose from {', '.join(TASKS)} or 'all'")
+        args.overrides = [f"downstream.tasks=[{','.join(tasks)}]", f"downstream.init={args.init}",
+                          f"downstream.fraction={args.fraction}"] + list(args.overrides)
+        cfg = resolve_cli_config(args)
+        if not cfg.data.root:
+            raise ConfigError("no data: pass --data ROOT_OR_INDEX (or set data.root)")
+        summary = run_finetune(cfg, Path(args.out), resume=args.resume)
+    except (ConfigError, DataError, CheckpointError, FileExistsError, FileNotFoundError, ValueError) as err:
+        return _fail(err, 2)
+    except TrainingDiverged as err:
+        return _fail(err, 1)
+    if summary["rank"] == 0:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    try:
+        metrics = run_evaluate(args.ckpt, args.data, args.out, args.split)
+    except (ConfigError, DataError, CheckpointError, FileNotFoundError, ValueError) as err:
+        return _fail(err, 2)
+    print(markdown_tables({k: v for k, v in metrics.items() if isinstance(v, float)}))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``finetune`` and ``evaluate`` to the ``driveworld`` command's subparsers."""
+    p = subparsers.add_parser("finetune", help="fine-tune the pre-trained encoder on downstream tasks",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_pretrain_arguments(p)
+    p.add_argument("--init", default="scratch", help="'scratch', a pre-training run/checkpoint, or an encoder file")
+    p.add_argument("--tasks", default="all", help=f"'all' or a comma list of {', '.join(TASKS)}")
+    p.add_argument("--fraction", type=float, default=1.0, help="share of the train scenes to fine-tune on")
+    p.set_defaults(func=cmd_finetune)
+    e = subparsers.add_parser("evaluate", help="score a fine-tuned run with the field's metrics",
+                              description="example: driveworld evaluate runs/ft --split val")
+    e.add_argument("ckpt", help="fine-tuning run directory or checkpoint")
+    e.add_argument("--data", default=None, help="score on this root/index instead of the run's")
+    e.add_argument("--out", default=None, help="where eval.json / eval.md go (default: the run directory)")
+    e.add_argument("--split", default="val")
+    e.set_defaults(func=cmd_evaluate)

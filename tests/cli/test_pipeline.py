@@ -1,0 +1,47 @@
+"""The whole command line on a generated world: sim -> prepare -> pretrain -> finetune -> evaluate -> visualize."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from driveworld.cli import main
+
+
+@pytest.fixture(scope="module")
+def index(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline") / "world"
+    assert main(["sim", "--preset", "tiny", "--scenes", "2", "--keyframes", "8", "--seed", "2", "--out", str(root),
+                 "--quiet"]) == 0
+    assert main(["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", "occ3d", "--out",
+                 str(root / "index.npz")]) == 0
+    return root / "index.npz"
+
+
+def test_pretrain_finetune_evaluate_visualize(index, tmp_path, capsys):
+    pre, ft = tmp_path / "pre", tmp_path / "ft"
+    common = ["--preset", "debug", "--data", str(index), "--steps", "3", "--set", "train.eval_clips=2"]
+    assert main(["pretrain", "--out", str(pre), *common]) == 0
+    assert (pre / "eval.json").exists() and "occ_miou_t0" in json.loads((pre / "eval.json").read_text())
+    assert main(["finetune", "--out", str(ft), "--init", str(pre), "--tasks", "detection,mapping,planning",
+                 *common]) == 0
+    metrics = json.loads((ft / "eval.json").read_text())
+    for key in ("mAP", "NDS", "IoU_drivable", "L2_1s", "col_1s", "L2_1s_stp3"):
+        assert key in metrics, key
+    capsys.readouterr()
+    assert main(["evaluate", str(ft)]) == 0
+    assert "Tab. 3" in capsys.readouterr().out
+    viz = tmp_path / "viz"
+    assert main(["visualize", str(pre), "--out", str(viz)]) == 0
+    for name in ("occupancy_now.png", "occupancy_future.gif", "cameras.png", "prompt_features.png", "curves.png"):
+        assert (viz / name).stat().st_size > 0, name
+
+
+def test_finetune_rejects_unknown_tasks_and_bad_fraction(index, tmp_path, capsys):
+    assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "a"),
+                 "--tasks", "detection,dancing"]) == 2
+    assert "dancing" in capsys.readouterr().err
+    assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "b"),
+                 "--fraction", "1.5", "--steps", "1"]) == 2
+    assert "fraction" in capsys.readouterr().err
