@@ -45,3 +45,14 @@ def test_finetune_rejects_unknown_tasks_and_bad_fraction(index, tmp_path, capsys
     assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "b"),
                  "--fraction", "1.5", "--steps", "1"]) == 2
     assert "fraction" in capsys.readouterr().err
+
+
+def test_fifty_steps_on_the_tiny_world_lower_the_loss(index, tmp_path):
+    run = tmp_path / "pre50"
+    assert main(["pretrain", "--preset", "debug", "--data", str(index), "--out", str(run), "--steps", "50",
+                 "--set", "train.eval_clips=1", "train.ckpt_every=50", "data.augment=false"]) == 0
+    losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()
+              if "loss" in json.loads(line)]
+    assert len(losses) >= 40
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.9 * first, (first, last)
