@@ -56,3 +56,11 @@ def test_fifty_steps_on_the_tiny_world_lower_the_loss(index, tmp_path):
     assert len(losses) >= 40
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
     assert last < 0.9 * first, (first, last)
+
+
+def test_occupancy_baselines_score_free_as_zero(index):
+    from driveworld.eval.baselines import occupancy_baselines
+
+    scores = occupancy_baselines(str(index), preset="debug", train_every=3, split="train")
+    assert scores["all_free_occ_iou_t0"] == 0.0
+    assert 0.0 < scores["majority_occ_iou_t0"] <= 1.0 and "majority_occ_miou_t+1" in scores
