@@ -91,8 +91,9 @@ def build_model(cfg: RunConfig) -> nn.Module:
 
 
 class OccupancyEvaluator:
-    """Validation loss and Occ3D mIoU / IoU (camera-visible voxels) of the current frame (t0, the last
-    observed) and of each imagined frame (t+k), over the first ``max_clips`` clips (0: all) of ``dataset``.
+    """Validation loss, action L1 (speed m/s, steering rad; observed and imagined frames) and Occ3D mIoU / IoU
+    (camera-visible voxels) of the current frame (t0, the last observed) and of each imagined frame (t+k), over
+    the first ``max_clips`` clips (0: all) of ``dataset``.
     Called with the model in eval mode under no_grad, so its latent is the posterior / prior mean."""
 
     def __init__(self, dataset: Dataset, collate_fn: Collate, device: torch.device, batch_size: int = 1,
@@ -105,19 +106,27 @@ class OccupancyEvaluator:
     def __call__(self, model: nn.Module) -> dict[str, float]:
         per_frame: dict[int, OccupancyMetrics] = {}
         loss_sum, clips = 0.0, 0
+        action_obs, action_fut = torch.zeros(2), torch.zeros(2)
         for batch in self.loader:
             batch = to_device(batch, self.device)
             with self.autocast():
                 loss, _ = model(batch)
-                logits = model.predict(batch)["occupancy"]  # (B, F, K, X, Y, Z)
+                outputs = model.predict(batch)
+            logits = outputs["occupancy"]  # (B, F, K, X, Y, Z)
             b = logits.shape[0]
             loss_sum, clips = loss_sum + float(loss) * b, clips + b
             t = batch[keys.IMAGES].shape[1]
+            if "action" in outputs:  # (B, F, 2) speed, steering: L1 over observed and over imagined frames
+                err = (outputs["action"].float() - batch[keys.ACTIONS].float()).abs().cpu()
+                action_obs, action_fut = action_obs + err[:, :t].mean(1).sum(0), action_fut + err[:, t:].mean(1).sum(0)
             pred = logits.argmax(2).cpu()
             for f in range(t - 1, pred.shape[1]):
                 metric = per_frame.setdefault(f - (t - 1), OccupancyMetrics(logits.shape[2]))
                 metric.update(pred[:, f], batch[keys.OCC][:, f].cpu(), batch[keys.OCC_MASK_CAMERA][:, f].cpu())
         out = {"val_loss": loss_sum / max(clips, 1), "val_clips": float(clips)}
+        if action_obs.any():
+            for name, total in (("observed", action_obs), ("future", action_fut)):
+                out[f"action_l1_speed_{name}"], out[f"action_l1_steering_{name}"] = (total / max(clips, 1)).tolist()
         for k, metric in sorted(per_frame.items()):
             scores = metric.compute()
             name = "t0" if k == 0 else f"t+{k}"

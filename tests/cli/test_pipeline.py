@@ -23,7 +23,8 @@ def test_pretrain_finetune_evaluate_visualize(index, tmp_path, capsys):
     pre, ft = tmp_path / "pre", tmp_path / "ft"
     common = ["--preset", "debug", "--data", str(index), "--steps", "3", "--set", "train.eval_clips=2"]
     assert main(["pretrain", "--out", str(pre), *common]) == 0
-    assert (pre / "eval.json").exists() and "occ_miou_t0" in json.loads((pre / "eval.json").read_text())
+    pre_eval = json.loads((pre / "eval.json").read_text())
+    assert {"occ_miou_t0", "occ_miou_t+1", "action_l1_speed_future", "action_l1_steering_observed"} <= set(pre_eval)
     assert main(["finetune", "--out", str(ft), "--init", str(pre), "--tasks", "detection,mapping,planning",
                  *common]) == 0
     metrics = json.loads((ft / "eval.json").read_text())
