@@ -3,13 +3,12 @@ import math
 import torch
 
 from driveworld.bench.compare import (
-    chunked_sca_layer,
     compare_rssm,
     naive_bev_pool,
     pixel_index,
     prototype_bev_pool,
 )
-from driveworld.bench.step import nuscenes_rig
+from driveworld.bench.step import chunked_sca_layer, nuscenes_rig
 from driveworld.models.view_transform import (
     BEVGrid,
     SpatialCrossAttention,

@@ -1,4 +1,5 @@
 import argparse
+import dataclasses
 import json
 import math
 
@@ -54,8 +55,10 @@ def test_flops_are_positive_and_scale_with_batch():
     assert 2 * one - per_module["prompts"] * 3 <= two <= 2 * one
 
 
-def test_checkpointing_changes_memory_not_the_math():
+@pytest.mark.parametrize("view_transform", ["lss", "bevformer"])
+def test_checkpointing_changes_memory_not_the_math(view_transform):
     cfg = preset("debug")
+    cfg = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, view_transform=view_transform))
     plain, ckpt = make_step(cfg, 1, CPU, "fp32"), make_step(cfg, 1, CPU, "fp32")
     assert enable_checkpointing(ckpt.model)
     for step in (plain, ckpt):
@@ -67,3 +70,6 @@ def test_checkpointing_changes_memory_not_the_math():
     backbone = dict(ckpt.model.encoder.backbone.named_parameters())
     grad = plain.model.encoder.backbone.layer1[0].conv1.weight.grad
     torch.testing.assert_close(backbone["layer1.0.module.conv1.weight"].grad, grad)
+    view = dict(ckpt.model.encoder.view_transform.named_parameters())
+    for name, p in plain.model.encoder.view_transform.named_parameters():
+        torch.testing.assert_close(view[name.replace("depth_net.", "depth_net.module.")].grad, p.grad)

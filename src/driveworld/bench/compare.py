@@ -4,7 +4,7 @@
   one ``index_add``) against ``naive_bev_pool`` (geometry recomputed every call, the full depth x context outer
   product of every frustum point scattered, out-of-grid points into a dump row), and ``prototype_bev_pool``, a
   proposed model change: the same forward with an explicit backward (see ``_FixedGeometryPool``).
-* ``compare_sca``: memory of the BEVFormer-style layer whole against ``chunked_sca_layer`` (a proposed change).
+* ``compare_sca``: memory of a BEVFormer-style layer whole and as ``step.chunked_sca_layer`` (a proposed change).
 * ``compare_lss``: our encoder (neck + LSS view transform) at lift-splat-shoot's setting.
 * ``compare_rssm``: our MSSM at MILE's RSSM sizes against ``MinimalRSSM``, a reference written to those sizes.
 """
@@ -17,7 +17,6 @@ import torch
 import torch.nn.functional as F
 import torchvision
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 
 from driveworld.losses import balanced_kl, gaussian_kl
 from driveworld.models.build import EncoderConfig, build_encoder
@@ -36,7 +35,7 @@ from driveworld.models.view_transform import (
 )
 
 from .peak import DTYPES, PeakMemory, median, time_calls, time_interleaved
-from .step import autocast, nuscenes_rig
+from .step import autocast, chunked_sca_layer, nuscenes_rig
 
 
 def naive_bev_pool(depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
@@ -138,37 +137,6 @@ def bench_pooling(inputs: dict, device: torch.device, repeats: int = 10) -> dict
 
 
 # ------------------------------------------------------------------------------- BEVFormer-style sampling
-def _sample_and_weigh(value: torch.Tensor, grid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """(M, C, h, w) maps, (M, Q, K, 2) sampling grid, (M, Q, K) weights -> (M, C, Q) weighted sums."""
-    return torch.einsum("mcqk,mqk->mcq", F.grid_sample(value, grid, align_corners=False), weight)
-
-
-def chunked_sca_layer(layer: nn.Module, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
-                      visible: torch.Tensor, chunk: int = 1) -> torch.Tensor:
-    """A ``SpatialCrossAttention`` layer's forward, sampling ``chunk`` feature maps at a time, each under
-    activation checkpointing: the (B * N, C, Q, K) samples never exist at once (31 GB at the paper setting: 24
-    maps of 256 channels, 40 000 queries, 32 points), only one chunk's, in forward and again in backward. Same
-    arguments and result as the layer; the proposed model change is these lines in place of its
-    ``grid_sample`` + ``einsum``."""
-    b, q, c = query.shape
-    n, h, w = value.shape[1], value.shape[3], value.shape[4]
-    k = layer.num_heights * layer.num_points
-    offsets = layer.offsets(query).view(b, 1, q, layer.num_heights, layer.num_points, 2)
-    attn = layer.weights(query).view(b, 1, q, k).softmax(dim=-1)
-    loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
-    grid = (loc + 0.5) / loc.new_tensor([w, h]) * 2 - 1
-    mask = visible[..., None].expand(b, n, q, layer.num_heights, layer.num_points).reshape(b, n, q, k)
-    weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
-    maps = value.flatten(0, 1)
-    per_camera = torch.cat([checkpoint(_sample_and_weigh, maps[i:i + chunk], grid[i:i + chunk],
-                                       weight[i:i + chunk], use_reentrant=False)
-                            for i in range(0, b * n, chunk)]).view(b, n, c, q)
-    cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)
-    agg = per_camera.sum(dim=1) / cameras[:, None]
-    query = layer.norm1(query + layer.proj(agg.transpose(1, 2)))
-    return layer.norm2(query + layer.ffn(query))
-
-
 def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, cameras: int = 6,
                 feature_hw: tuple[int, int] = (56, 100), heights: int = 4, points: int = 8,
                 repeats: int = 2) -> dict[str, object]:

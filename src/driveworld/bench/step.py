@@ -9,6 +9,7 @@ on a separate, instrumented step because its hooks synchronise the device at eve
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 from torch.utils.flop_counter import FlopCounterMode
@@ -104,27 +106,59 @@ class Checkpointed(nn.Module):
         return self.module(*args)
 
 
+def _sample_and_weigh(value: torch.Tensor, grid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(M, C, h, w) maps, (M, Q, K, 2) sampling grid, (M, Q, K) weights -> (M, C, Q) weighted sums."""
+    return torch.einsum("mcqk,mqk->mcq", F.grid_sample(value, grid, align_corners=False), weight)
+
+
+def chunked_sca_layer(layer: nn.Module, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
+                      visible: torch.Tensor, chunk: int = 1) -> torch.Tensor:
+    """A ``SpatialCrossAttention`` layer's forward, sampling ``chunk`` feature maps at a time, each under
+    activation checkpointing: the (B * N, C, Q, K) samples never exist at once (31 GB at the paper setting: 24
+    maps of 256 channels, 40 000 queries, 32 points), only one chunk's, in forward and again in backward. Same
+    arguments and result as the layer; the proposed model change is these lines in place of its
+    ``grid_sample`` + ``einsum``."""
+    b, q, c = query.shape
+    n, h, w = value.shape[1], value.shape[3], value.shape[4]
+    k = layer.num_heights * layer.num_points
+    offsets = layer.offsets(query).view(b, 1, q, layer.num_heights, layer.num_points, 2)
+    attn = layer.weights(query).view(b, 1, q, k).softmax(dim=-1)
+    loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
+    grid = (loc + 0.5) / loc.new_tensor([w, h]) * 2 - 1
+    mask = visible[..., None].expand(b, n, q, layer.num_heights, layer.num_points).reshape(b, n, q, k)
+    weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
+    maps = value.flatten(0, 1)
+    per_camera = torch.cat([checkpoint(_sample_and_weigh, maps[i:i + chunk], grid[i:i + chunk],
+                                       weight[i:i + chunk], use_reentrant=False)
+                            for i in range(0, b * n, chunk)]).view(b, n, c, q)
+    cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)
+    agg = per_camera.sum(dim=1) / cameras[:, None]
+    query = layer.norm1(query + layer.proj(agg.transpose(1, 2)))
+    return layer.norm2(query + layer.ffn(query))
+
+
 def enable_checkpointing(model: DriveWorld) -> list[str]:
-    """Wrap the activation-heavy blocks in ``Checkpointed``: every backbone block (image resolution), the
-    view-transform layers and the 3D occupancy convs. Returns the wrapped module names."""
-    wrapped = []
+    """Recompute instead of store where activations are large: every backbone block (image resolution), the
+    LSS depth net or each BEVFormer layer's sampling (per camera, ``chunked_sca_layer``) and the 3D occupancy
+    convs. Returns the names of the modules changed."""
+    changed = []
     backbone = model.encoder.backbone
     for stage in range(1, 5):
         layer = getattr(backbone, f"layer{stage}")
         for i in range(len(layer)):
             layer[i] = Checkpointed(layer[i])
-            wrapped.append(f"encoder.backbone.layer{stage}.{i}")
+            changed.append(f"encoder.backbone.layer{stage}.{i}")
     view = model.encoder.view_transform
     if isinstance(view, LiftSplatShoot):
         view.depth_net = Checkpointed(view.depth_net)
-        wrapped.append("encoder.view_transform.depth_net")
+        changed.append("encoder.view_transform.depth_net")
     else:
-        for i in range(len(view.layers)):
-            view.layers[i] = Checkpointed(view.layers[i])
-            wrapped.append(f"encoder.view_transform.layers.{i}")
+        for i, layer in enumerate(view.layers):
+            layer.forward = functools.partial(chunked_sca_layer, layer)
+            changed.append(f"encoder.view_transform.layers.{i}")
     model.occupancy_head.conv = Checkpointed(model.occupancy_head.conv)
-    wrapped.append("occupancy_head.conv")
-    return wrapped
+    changed.append("occupancy_head.conv")
+    return changed
 
 
 def _tensors(value: object) -> Iterator[torch.Tensor]:
