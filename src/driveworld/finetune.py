@@ -28,9 +28,9 @@ from driveworld.data import DataError
 from driveworld.data.collate import collate_clips
 from driveworld.downstream_eval import evaluate, markdown_tables
 from driveworld.models.downstream import TASKS, DownstreamModel, build_downstream
-from driveworld.pretrain import add_pretrain_arguments, resolve_cli_config
+from driveworld.pretrain import add_pretrain_arguments, open_run_dir, resolve_cli_config
 from driveworld.train import rng
-from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, find_latest, load_checkpoint
+from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, load_checkpoint
 from driveworld.train.distributed import barrier, init_distributed, shutdown
 from driveworld.train.loop import TrainingDiverged, to_device, train
 
@@ -102,14 +102,7 @@ def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
     out_dir = Path(out_dir)
     env = init_distributed(cfg.train.device)
     try:
-        if not resume and find_latest(out_dir / "checkpoints") is not None:
-            raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
-                                  f"or choose another --out")
-        if env.is_main:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            from driveworld.config import to_yaml
-
-            atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+        open_run_dir(cfg, out_dir, resume, env.is_main)
         dataset = downstream_dataset(cfg, "train")
         init = cfg.downstream.init
         if init != "scratch" and Path(init).is_dir():  # a run directory: its latest complete checkpoint

@@ -134,6 +134,16 @@ class OccupancyEvaluator:
         return out
 
 
+def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> None:
+    """Refuse to train over an existing run unless resuming; rank 0 writes the resolved config.yaml."""
+    if not resume and find_latest(out_dir / "checkpoints") is not None:
+        raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
+                              f"or choose another --out")
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+
+
 def run_pretrain(cfg: RunConfig, out_dir: Path, resume: bool = False, dataset_factory: DatasetFactory | None = None,
                  collate_fn: Collate | None = None,
                  evaluate: Callable[[nn.Module], dict[str, float]] | None = None) -> dict:
@@ -151,12 +161,7 @@ def run_pretrain(cfg: RunConfig, out_dir: Path, resume: bool = False, dataset_fa
     collate = collate_fn or collate_clips
     env = init_distributed(cfg.train.device)
     try:
-        if not resume and find_latest(out_dir / "checkpoints") is not None:
-            raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
-                                  f"or choose another --out")
-        if env.is_main:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+        open_run_dir(cfg, out_dir, resume, env.is_main)
         dataset = factory(cfg, "train")
         if evaluate is None:
             evaluate = _LazyEvaluator(factory, cfg, collate, env.device)
