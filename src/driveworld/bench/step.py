@@ -340,7 +340,9 @@ def bench_step(cfg: WorldModelConfig, batch_size: int, device: torch.device, dty
             step.forward = step.model
     times, peak_gb = time_step(step, repeats, warmup)
     step_s = median(times)
-    out.update(step_s=step_s, step_s_all=times, clips_per_s=batch_size / step_s, peak_mem_gb=peak_gb)
+    # The minimum is the least disturbed step: on a shared machine it is the closer estimate of the model's cost.
+    out.update(step_s=step_s, step_s_min=min(times), step_s_all=times, clips_per_s=batch_size / step_s,
+               peak_mem_gb=peak_gb)
     if flops:
         total, forward_flops = count_flops(step)
         out.update(flops=total, achieved_flops_per_s=total / step_s)
@@ -350,8 +352,9 @@ def bench_step(cfg: WorldModelConfig, batch_size: int, device: torch.device, dty
 
 
 def _compile(step: Step) -> dict[str, object]:
-    """torch.compile the model's forward; one compiled step is the compile time. Failures are reported, not
-    raised: CPU builds without a working C++ toolchain cannot run inductor."""
+    """torch.compile the model's forward; the first compiled step is the compile time. One eager step runs first:
+    it loads the task prompts' text encoder, which dynamo cannot trace. Failures are reported, not raised."""
+    step()
     start = time.perf_counter()
     try:
         step.forward = torch.compile(step.model)
