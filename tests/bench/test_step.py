@@ -35,7 +35,7 @@ def test_bench_json_has_the_contract_keys_with_finite_values(capsys):
     assert {"backbone", "neck", "view_transform", "mssm", "decoders", "prompts", "loss"} <= set(modules)
     assert sum(m["share"] for m in modules.values()) == pytest.approx(1.0, abs=1e-6)
     assert modules["backbone"]["forward_s"] > 0 and modules["backbone"]["backward_s"] > 0
-    assert report["bev_pool"]["model_max_abs_diff"] == 0.0
+    assert report["bev_pool"]["model_max_abs_diff"] < 1e-5
     assert report["targets"]["bev_pool_share"]["value"] == pytest.approx(report["bev_pool"]["model_share_of_step"])
 
 

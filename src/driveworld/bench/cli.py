@@ -53,7 +53,9 @@ def resolve_config(args: argparse.Namespace) -> WorldModelConfig:
     changes: dict[str, object] = {}
     if args.image_size:
         changes["image_size"] = _size(args.image_size)
-    if args.bev:
+    if args.bev is not None:
+        if args.bev < 2:
+            raise BenchError(f"--bev {args.bev} must be at least 2 cells")
         changes["grid"] = dataclasses.replace(cfg.grid, nx=args.bev, ny=args.bev)
         changes["occ_size"] = (args.bev, args.bev, cfg.occ_size[2])
     try:
@@ -83,27 +85,32 @@ def data_throughput(cfg: WorldModelConfig, batch_size: int, index: str | None, s
             out.update(sim_image_size=list(size), sim_keyframes=keyframes, sim_s=seconds,
                        sim_frames_per_s=keyframes / seconds)
         try:
+            from driveworld.data import DataError
             from driveworld.data.bench import bench_loader
             from driveworld.data.prepare import build_index
         except ImportError as err:
             out["loader"] = f"skipped: driveworld.data is not importable ({err})"
             return out
-        if index is None:
-            root = export_nuscenes(scenes, Path(tmp) / "world")
-            index = str(build_index(root, "v1.0-trainval", "occ3d", Path(tmp) / "index.npz"))
-        rows = bench_loader(Path(index), batch_size=batch_size, image_size=cfg.image_size, occ_size=cfg.occ_size,
-                            map_size=None, seed=seed, quiet=True)
+        try:
+            if index is None:
+                root = export_nuscenes(scenes, Path(tmp) / "world")
+                index = str(build_index(root, "v1.0-trainval", "occ3d", Path(tmp) / "index.npz"))
+            rows = bench_loader(Path(index), batch_size=batch_size, image_size=cfg.image_size,
+                                occ_size=cfg.occ_size, map_size=None, seed=seed, quiet=True)
+        except DataError as err:
+            raise BenchError(f"loader benchmark: {err}") from None
     out["loader"] = rows
     out["loader_clips_per_s"] = max(r["clips_per_s"] for r in rows)
     return out
 
 
 def _run_dtype(cfg: WorldModelConfig, args: argparse.Namespace, device: torch.device, dtype: str,
-               peaks: dict[str, dict[str, float]], checkpointing: bool = False) -> tuple[dict[str, object], Step]:
+               peaks: dict[str, dict[str, float]], variant: str | None = None) -> tuple[dict[str, object], Step]:
+    """One precision's step; ``variant`` "checkpointing" or "compile" times only that variant of it."""
     try:
         run, step = bench_step(cfg, args.batch_size, device, dtype, repeats=args.steps, warmup=args.warmup,
-                               compile_model=args.compile and not checkpointing, checkpointing=checkpointing,
-                               flops=not checkpointing, with_breakdown=not args.no_breakdown)
+                               compile_model=variant == "compile", checkpointing=variant == "checkpointing",
+                               flops=variant is None, with_breakdown=not args.no_breakdown, seed=args.seed)
     except (torch.OutOfMemoryError, MemoryError) as err:
         raise BenchError(f"out of memory at {cfg.image_size} images, BEV {cfg.grid.ny}x{cfg.grid.nx}: "
                          "scale down with --image-size / --bev / --batch-size") from err
@@ -120,6 +127,10 @@ def _run_dtype(cfg: WorldModelConfig, args: argparse.Namespace, device: torch.de
 
 def run_bench(args: argparse.Namespace) -> dict[str, object]:
     """Everything ``driveworld bench`` reports, as one dict."""
+    if args.steps < 1 or args.warmup < 0 or args.batch_size < 1:
+        raise BenchError("--steps and --batch-size must be at least 1, --warmup at least 0")
+    if args.device and args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise BenchError(f"--device {args.device}: CUDA is not available in this torch build or machine")
     device = torch.device(args.device) if args.device else default_device()
     compares = {"compare_lss": compare_lss, "compare_rssm": compare_rssm, "compare_sca": compare_sca}
     if any(getattr(args, name) for name in compares):
@@ -143,8 +154,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     runs = {}
     for dtype in dtypes:
         runs[dtype], step = _run_dtype(cfg, args, device, dtype, peaks)
-        pool_inputs = pooling_inputs(step)  # the last run's is the primary's
-        del step
+        if dtype == primary:
+            pool_inputs = pooling_inputs(step)
+        del step  # before the next model is built, so its peak memory does not include this one
         gc.collect()
     main = runs[primary]
     for key in ("step_s", "clips_per_s", "flops", "achieved_flops_per_s", "peak_flops_per_s", "mfu",
@@ -158,8 +170,14 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         pool["model_share_of_step"] = pool["model_s"] / main["step_s"]
         pool["prototype_share_of_step"] = pool["prototype_s"] / main["step_s"]
         report["bev_pool"] = pool
+    if args.compile:
+        compiled, _ = _run_dtype(cfg, args, device, primary, peaks, variant="compile")
+        report["compile"] = compiled["compile"]
+        if "error" not in compiled["compile"]:
+            report["compile"].update(step_s=compiled["step_s"], eager_step_s=main["step_s"],
+                                     speedup=main["step_s"] / compiled["step_s"])
     if args.checkpointing:
-        ckpt, _ = _run_dtype(cfg, args, device, primary, peaks, checkpointing=True)
+        ckpt, _ = _run_dtype(cfg, args, device, primary, peaks, variant="checkpointing")
         report["checkpointing"] = {"step_s": ckpt["step_s"], "peak_mem_gb": ckpt["peak_mem_gb"],
                                    "peak_mem_gb_without": main["peak_mem_gb"],
                                    "memory_saving": 1 - ckpt["peak_mem_gb"] / main["peak_mem_gb"],
@@ -211,9 +229,7 @@ def _print_human(report: dict) -> None:
             for name, row in r["breakdown"]["modules"].items():
                 print(f"  {name:15s} {row['s'] * 1e3:8.1f} ms (fwd {row['forward_s'] * 1e3:7.1f}, bwd "
                       f"{row['backward_s'] * 1e3:7.1f})  {row['share']:6.1%}  {row['forward_gflop']:7.2f} GFLOP fwd")
-        if "compile" in r:
-            print(f"compile ({dtype}): {r['compile']}")
-    for key in ("bev_pool", "checkpointing", "data", "targets"):
+    for key in ("bev_pool", "compile", "checkpointing", "data", "targets"):
         if key in report:
             print(f"{key}: {json.dumps(report[key], default=str)}")
 

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 import torchvision
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from driveworld.losses import balanced_kl, gaussian_kl
 from driveworld.models.build import EncoderConfig, build_encoder
@@ -176,6 +177,15 @@ def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, camer
     return out
 
 
+def _forward_gflop(fn: Callable[[], torch.Tensor]) -> float:
+    """Forward GFLOP only: FlopCounterMode's backward formula ignores conv groups, so it counts EfficientNet's
+    depthwise backward ~20x too high."""
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
 # --------------------------------------------------------------------------------------- lift-splat-shoot
 LSS_GRID = BEVGrid(x_range=(-50.0, 50.0), y_range=(-50.0, 50.0), z_range=(-10.0, 10.0), nx=200, ny=200)
 
@@ -227,12 +237,16 @@ def compare_lss(device: torch.device, image_size: tuple[int, int] = (128, 352), 
         encoder = lss_encoder(trunk, grid=grid).to(device).train()
         head = nn.Conv2d(64, 1, 1).to(device)
 
-        def fwd_bwd(encoder: BEVEncoder = encoder, head: nn.Module = head) -> None:
+        def loss(encoder: BEVEncoder = encoder, head: nn.Module = head) -> torch.Tensor:
+            return F.binary_cross_entropy_with_logits(head(encoder(images, k, e)), target)
+
+        def fwd_bwd(encoder: BEVEncoder = encoder, loss: Callable[[], torch.Tensor] = loss) -> None:
             encoder.zero_grad(set_to_none=True)
-            F.binary_cross_entropy_with_logits(head(encoder(images, k, e)), target).backward()
+            loss().backward()
 
         runs[trunk] = fwd_bwd
-        results[trunk] = {"params_m": sum(p.numel() for p in encoder.parameters()) / 1e6}
+        results[trunk] = {"params_m": sum(p.numel() for p in encoder.parameters()) / 1e6,
+                          "forward_gflop": _forward_gflop(loss)}
     for trunk, seconds in time_interleaved(runs, device, repeats).items():
         results[trunk]["fwd_bwd_s"] = seconds
     return results
@@ -327,6 +341,7 @@ def compare_rssm(device: torch.device, hidden_dim: int = 1024, state_dim: int = 
                 loss.backward()
 
             runs[name, dtype] = fwd_bwd
+        results[name]["forward_gflop"] = _forward_gflop(lambda model=model, loss_fn=loss_fn: loss_fn(model))
     for (name, dtype), seconds in time_interleaved(runs, device, repeats).items():
         results[name][f"{dtype}_s"] = seconds
     return results

@@ -3,6 +3,7 @@
 MFU here is achieved FLOP/s over the *measured* peak of the same process on the same device, not a datasheet
 number: on a shared 2-core VM the datasheet says nothing about the cycles we actually get. The peak of a dtype
 is the faster of a large square matmul and a ResNet-like 3x3 convolution, both in the layout the model uses.
+Training steps are reported as medians (with the minimum alongside); peaks as the fastest call.
 """
 
 from __future__ import annotations
@@ -62,26 +63,28 @@ def median(values: list[float]) -> float:
     return statistics.median(values)
 
 
-def matmul_flops_per_s(device: torch.device, dtype: torch.dtype, n: int, repeats: int = 5) -> float:
+def matmul_flops_per_s(device: torch.device, dtype: torch.dtype, n: int, repeats: int = 10) -> float:
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
-    return 2 * n**3 / median(time_calls(lambda: a @ b, device, repeats))
+    return 2 * n**3 / min(time_calls(lambda: a @ b, device, repeats))
 
 
 def conv_flops_per_s(device: torch.device, dtype: torch.dtype, batch: int, channels: int, size: int,
-                     repeats: int = 5) -> float:
+                     repeats: int = 10) -> float:
     """A 3x3, stride 1 convolution as in a ResNet stage, NCHW as the model feeds it."""
     x = torch.randn(batch, channels, size, size, device=device, dtype=dtype)
     w = torch.randn(channels, channels, 3, 3, device=device, dtype=dtype)
     flops = 2 * batch * channels * channels * 9 * size * size
-    return flops / median(time_calls(lambda: F.conv2d(x, w, padding=1), device, repeats))
+    return flops / min(time_calls(lambda: F.conv2d(x, w, padding=1), device, repeats))
 
 
 def measure_peaks(device: torch.device, dtypes: tuple[str, ...] = ("fp32", "bf16"),
                   quick: bool = False) -> dict[str, dict[str, float]]:
     """FLOP/s of the matmul and conv micro-benchmarks per dtype and their max, the ``peak``.
 
-    ``quick`` uses small problems (tests, the debug preset): fast, but they under-estimate the peak.
+    Each uses its fastest call: a peak is what the machine can do, and other jobs only ever slow a call down, so
+    the MFU it divides is conservative. ``quick`` uses small problems (tests, the debug preset): fast, but they
+    under-estimate the peak.
     """
     if device.type == "cuda":
         n, conv = (2048, (16, 128, 32)) if quick else (8192, (64, 256, 56))

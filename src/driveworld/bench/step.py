@@ -1,8 +1,9 @@
 """One DriveWorld training step: wall time, FLOPs, MFU, peak memory and where the time goes.
 
 A step is what the training loop does per batch: zero the gradients, forward under the chosen precision,
-backward, AdamW update. FLOPs come from ``torch.utils.flop_counter.FlopCounterMode`` over forward + backward (the
-optimizer's element-wise work is not counted, as in every MFU convention). The per-module breakdown is measured
+backward, AdamW update. FLOPs come from ``torch.utils.flop_counter.FlopCounterMode`` over forward + backward.
+Not counted: the optimizer's element-wise work (as in every MFU convention), torchvision's deformable convolutions
+and ``grid_sample`` (no formula), so the paper preset's MFU is a lower bound. The per-module breakdown is measured
 on a separate, instrumented step because its hooks synchronise the device at every module boundary.
 """
 
@@ -329,14 +330,14 @@ def time_step(step: Step, repeats: int, warmup: int) -> tuple[list[float], float
 
 def bench_step(cfg: WorldModelConfig, batch_size: int, device: torch.device, dtype: str, *, repeats: int = 5,
                warmup: int = 2, compile_model: bool = False, checkpointing: bool = False, flops: bool = True,
-               with_breakdown: bool = True) -> tuple[dict[str, object], Step]:
+               with_breakdown: bool = True, seed: int = 0) -> tuple[dict[str, object], Step]:
     """Time ``repeats`` training steps and measure their peak memory; FLOPs and the breakdown of the same model
     when asked. Returns the results and the step (for ``pooling_inputs``)."""
-    step = make_step(cfg, batch_size, device, dtype, checkpointing=checkpointing)
+    step = make_step(cfg, batch_size, device, dtype, checkpointing=checkpointing, seed=seed)
     out: dict[str, object] = {}
     if compile_model:
         out["compile"] = _compile(step)
-        if "error" in out["compile"]:
+        if "error" in out["compile"]:  # time the eager step instead; the error says why
             step.forward = step.model
     times, peak_gb = time_step(step, repeats, warmup)
     step_s = median(times)
