@@ -188,3 +188,13 @@ def test_seeded_clips_seed_the_load_and_pass_epoch_keys():
     a, b = SeededClips(Keys())[(2, 1, 99)], SeededClips(Keys(), epoch_keys=True)[(2, 1, 99)]
     assert a["key"] == 1 and b["key"] == (2, 1)
     assert torch.equal(a["noise"], b["noise"])  # the same clip seed, the same draws, in any process
+
+
+def test_read_metrics_of_a_run_directory_not_yet_created(tmp_path):
+    # kill_resume polls a run directory that a subprocess creates meanwhile: neither state may raise
+    out = tmp_path / "run"
+    assert read_metrics(out) == []
+    out.mkdir()
+    assert read_metrics(out) == []
+    (out / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, "lo')
+    assert read_metrics(out) == [{"step": 1}] == read_metrics(out / "metrics.jsonl")

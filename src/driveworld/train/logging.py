@@ -21,15 +21,20 @@ TENSORBOARD = "tensorboard"
 def read_metrics(path: str | Path) -> list[dict]:
     """The records of a ``metrics.jsonl``; a torn (unparsable) line is skipped."""
     path = Path(path)
-    if path.is_dir():
+    # Decided by name, not by what is on disk: a run directory that another process creates between two
+    # checks must not be read as the file itself.
+    if path.suffix != ".jsonl":
         path = path / METRICS
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return []
     records = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
+    for line in text.splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
     return records
 
 
