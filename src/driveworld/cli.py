@@ -184,12 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--steps", type=int, default=60, help="pre-training and fine-tuning steps")
     d.set_defaults(func=cmd_demo)
 
-    from driveworld import finetune, pretrain, visualize
+    from driveworld import experiment, finetune, pretrain, visualize
     from driveworld.bench import cli as bench_cli
     from driveworld.data import bench as data_bench
     from driveworld.data import prepare
 
-    for module in (prepare, data_bench, pretrain, finetune, visualize, bench_cli):
+    for module in (prepare, data_bench, pretrain, finetune, visualize, bench_cli, experiment):
         module.register(sub)
     return p
 

@@ -1,0 +1,53 @@
+"""``driveworld experiment {main,ablation,scale}``: the paper's relative claims, measured on the embedded world.
+
+    driveworld experiment main --budget cpu --seeds 3 --out runs/exp        # Tabs. 3-8: scratch / 3D occ / DriveWorld
+    driveworld experiment ablation --budget cpu --seeds 3 --out runs/exp    # Tab. 1
+    driveworld experiment scale --budget cpu --seeds 3 --out runs/exp       # Tab. 2
+    driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
+
+The three share worlds and the runs they have in common when given the same ``--out``; running a command again
+resumes interrupted runs and skips finished ones, so an experiment can be stopped (Ctrl-C, SIGTERM) and
+continued. Writes ``<experiment>.json``, ``.md`` (the tables, with the command that made them) and ``.png``.
+See ``plan`` for the budgets, variants and data splits and ``report`` for the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from driveworld.config import ConfigError
+from driveworld.experiment.plan import BUDGETS, EXPERIMENTS, resolve_budget
+from driveworld.experiment.report import write_report
+from driveworld.experiment.runner import run_experiment
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    try:
+        budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps)
+        result = run_experiment(args.name, budget, list(range(args.seeds)), args.out)
+    except ConfigError as err:
+        print(f"driveworld experiment: error: {err}", file=sys.stderr)
+        return 2
+    command = shlex.join(["driveworld", "experiment", args.name, "--budget", args.budget, "--seeds", str(args.seeds),
+                          "--out", str(args.out),
+                          *(["--pretrain-steps", str(args.pretrain_steps)] if args.pretrain_steps else []),
+                          *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else [])])
+    paths = write_report(result, Path(args.out), command)
+    print(f"[experiment] {args.name}: tables {paths['md']}, results {paths['json']}, plot {paths['png']}")
+    print(paths["md"].read_text())
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("experiment", help="pre-training variants x fine-tuning seeds -> the paper's tables",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("--budget", choices=sorted(BUDGETS), default="cpu")
+    p.add_argument("--seeds", type=int, default=3, help="fine-tuning seeds 0..N-1 per row")
+    p.add_argument("--out", default="runs/experiment")
+    p.add_argument("--pretrain-steps", type=int, default=None, help="override the budget's pre-training steps")
+    p.add_argument("--finetune-steps", type=int, default=None, help="override the budget's fine-tuning steps")
+    p.set_defaults(func=cmd_experiment)

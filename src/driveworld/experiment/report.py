@@ -1,0 +1,198 @@
+"""The report of an experiment: JSON, markdown tables in the paper's layouts (mean +- std over seeds), a PNG.
+
+* main: one summary table (a headline metric or two per task and the pre-training cost), then every task's
+  table in the layout of paper Tabs. 3-8 (``downstream_eval.TABLES``) with one row per initialisation.
+* ablation: paper Tab. 1 (check marks for RSSM / SSP / DMB / MLN / Task Prompt; detection mAP, NDS; tracking
+  AMOTA, AMOTP; mapping IoU-lane, IoU-road = our "lanes" and "drivable" layers).
+* scale: paper Tab. 2 (pre-training %, fine-tuning %; detection and tracking) plus mapping and planning.
+Every table also lists each pre-training run's occupancy scores (mIoU / IoU now and at the last imagined step).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from driveworld.downstream_eval import TABLES
+from driveworld.train.checkpoint import atomic_write, atomic_write_json
+
+# (metric, header, higher is better, scale)
+SUMMARY = (("mAP", "mAP↑", True, 1), ("NDS", "NDS↑", True, 1), ("AMOTA", "AMOTA↑", True, 1),
+           ("AMOTP", "AMOTP↓", False, 1), ("IoU_lanes", "IoU-lane %↑", True, 100),
+           ("IoU_drivable", "IoU-road %↑", True, 100), ("minADE", "minADE↓", False, 1),
+           ("minFDE", "minFDE↓", False, 1), ("EPA", "EPA↑", True, 1), ("IoU_n", "IoU-n %↑", True, 100),
+           ("VPQ_n", "VPQ-n %↑", True, 100), ("L2_avg", "L2 avg↓", False, 1), ("col_avg", "Col. avg %↓", False, 100))
+ABLATION = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_lanes", "IoU_drivable")
+SCALE = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_drivable", "L2_avg")
+PLOTTED = ("mAP", "NDS", "AMOTA", "IoU_drivable", "minADE", "L2_avg")
+_SCALE = {key: scale for key, _, _, scale in SUMMARY}
+_HEADER = {key: header for key, header, _, _ in SUMMARY}
+
+
+def seed_values(row: dict, key: str) -> list[float]:
+    """The finite values of ``key`` over a row's seeds."""
+    values = [r.get(key) for r in row["finetune"]]
+    return [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for one seed); NaN, NaN for none."""
+    if not values:
+        return math.nan, math.nan
+    arr = np.asarray(values, dtype=np.float64)
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+
+
+def cell(values: Sequence[float], scale: float = 1.0, digits: int = 3) -> str:
+    mean, std = mean_std(values)
+    if math.isnan(mean):
+        return "-"
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+
+
+def _digits(scale: float) -> int:
+    return 1 if scale == 100 else 3
+
+
+def _pretrain_cost(row: dict) -> str:
+    pre = row.get("pretrain")
+    if not pre or "wall_s" not in pre:
+        return "-"
+    return f"{pre['steps']} steps, {pre['wall_s'] / 60:.1f} min"
+
+
+def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(line) + " |" for line in lines]
+    return "\n".join(out)
+
+
+def summary_table(result: dict) -> str:
+    header = ["Initialisation", "pre-training cost", *(_HEADER[k] for k, *_ in SUMMARY)]
+    lines = [[r["label"], _pretrain_cost(r), *(cell(seed_values(r, k), s, _digits(s)) for k, _, _, s in SUMMARY)]
+             for r in result["rows"]]
+    return _table(header, lines)
+
+
+def task_tables(result: dict) -> str:
+    """Every task table of paper Tabs. 3-8, one row per initialisation (mean ± std over seeds)."""
+    blocks = []
+    for title, columns in TABLES:
+        if not any(seed_values(r, key) for r in result["rows"] for key, _, _ in columns):
+            continue
+        header = ["Method", *(h for _, h, _ in columns)]
+        lines = []
+        for r in result["rows"]:
+            cells = []
+            for key, _, fmt in columns:
+                mean, std = mean_std(seed_values(r, key))
+                cells.append("-" if math.isnan(mean) else f"{fmt(mean)} ± {fmt(std)}")
+            lines.append([r["label"], *cells])
+        blocks.append(f"**{title}**\n\n" + _table(header, lines))
+    return "\n\n".join(blocks)
+
+
+def ablation_table(result: dict) -> str:
+    header = ["RSSM", "SSP", "DMB", "MLN", "Task Prompt", *(_HEADER[k] for k in ABLATION)]
+    lines = [[*("✓" if f else "" for f in r["flags"]),
+              *(cell(seed_values(r, k), _SCALE[k], _digits(_SCALE[k])) for k in ABLATION)] for r in result["rows"]]
+    return _table(header, lines)
+
+
+def scale_table(result: dict) -> str:
+    header = ["Pre-train", "Fine-tune", *(_HEADER[k] for k in SCALE)]
+    lines = [[f"{r['pretrain_fraction']:.0%}", f"{r['finetune_fraction']:.0%}",
+              *(cell(seed_values(r, k), _SCALE[k], _digits(_SCALE[k])) for k in SCALE)] for r in result["rows"]]
+    return _table(header, lines)
+
+
+def pretrain_table(result: dict) -> str:
+    """Each distinct pre-training run once: cost and its own occupancy scores on the pre-training world's val."""
+    seen, lines = set(), []
+    for r in result["rows"]:
+        pre = r.get("pretrain")
+        if not pre or pre["run"] in seen:
+            continue
+        seen.add(pre["run"])
+        ev = pre.get("eval", {})
+        futures = sorted((k for k in ev if k.startswith("occ_miou_t+")), key=lambda k: int(k.rsplit("+", 1)[1]))
+        last = futures[-1] if futures else None
+
+        def fmt(key: str | None, ev: dict = ev) -> str:
+            value = ev.get(key) if key else None
+            return "-" if not isinstance(value, (int, float)) or math.isnan(value) else f"{value:.3f}"
+
+        lines.append([Path(pre["run"]).name, str(pre.get("steps", "-")),
+                      f"{pre['wall_s'] / 60:.1f}" if "wall_s" in pre else "-", ev.get("split", "-"),
+                      fmt("occ_miou_t0"), fmt("occ_iou_t0"), fmt(last), fmt(last and last.replace("miou", "iou"))])
+    if not lines:
+        return ""
+    return _table(["pre-training run", "steps", "wall min", "scored on", "mIoU t0", "IoU t0", "mIoU last future",
+                   "IoU last future"], lines)
+
+
+def sizes_text(result: dict) -> str:
+    parts = []
+    for key, s in result["sizes"].items():
+        if "error" in s:
+            parts.append(f"- {key}: {s['split']} split unavailable ({s['error']})")
+        else:
+            parts.append(f"- {key}: `{s['world']}` world, {s['split']} split, {s['scenes']} scenes, {s['clips']} clips")
+    return "\n".join(parts)
+
+
+def markdown(result: dict, command: str) -> str:
+    b, name = result["budget"], result["experiment"]
+    seeds = result["rows"][0]["seeds"] if result["rows"] else []
+    head = (f"# Experiment `{name}`, budget: `{b['model_preset']}` model preset, {b['pretrain_steps']} "
+            f"pre-training and {b['finetune_steps']} fine-tuning steps, fine-tuning seeds {seeds}\n\n"
+            f"```bash\n{command}\n```\n\nData (pre-training runs use seed 0; each fine-tuning seed also picks "
+            f"the kept scenes of a fraction < 1):\n\n{sizes_text(result)}\n")
+    body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result),
+            "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result)}[name]()
+    pre = pretrain_table(result)
+    return head + "\n## Fine-tuned on the fine-tuning world, scored on its val split (mean ± std over seeds)\n\n" + \
+        body + ("\n\n## Pre-training runs (occupancy on the pre-training world)\n\n" + pre if pre else "") + "\n"
+
+
+def plot(result: dict, out_png: Path) -> Path:
+    """Bars (mean) with error bars (std) and the seeds as dots, one panel per headline metric."""
+    from matplotlib.figure import Figure
+
+    keys = [k for k in PLOTTED if any(seed_values(r, k) for r in result["rows"])] or ["mAP"]
+    fig = Figure(figsize=(3.2 * len(keys), 3.4), dpi=100, layout="constrained")
+    labels = [r["name"] for r in result["rows"]]
+    for i, key in enumerate(keys):
+        ax = fig.add_subplot(1, len(keys), i + 1)
+        for j, r in enumerate(result["rows"]):
+            values = np.asarray(seed_values(r, key)) * _SCALE.get(key, 1)
+            mean, std = mean_std(values.tolist())
+            ax.bar(j, 0 if math.isnan(mean) else mean, yerr=0 if math.isnan(std) else std, color=f"C{j}",
+                   alpha=0.7, capsize=3)
+            ax.plot(np.full(len(values), j), values, "k.", markersize=4)
+        ax.set_xticks(range(len(labels)), labels, rotation=35, ha="right", fontsize=7)
+        ax.set_title(_HEADER.get(key, key), fontsize=9)
+    fig.suptitle(f"experiment {result['experiment']}: mean ± std over seeds", fontsize=10)
+    atomic_write(out_png, _png_bytes(fig))
+    return out_png
+
+
+def _png_bytes(fig) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def write_report(result: dict, out: Path, command: str) -> dict[str, Path]:
+    """``<experiment>.json``, ``.md`` and ``.png`` under ``out``; returns their paths."""
+    name = result["experiment"]
+    paths = {"json": out / f"{name}.json", "md": out / f"{name}.md", "png": out / f"{name}.png"}
+    atomic_write_json(paths["json"], {**result, "command": command})
+    atomic_write(paths["md"], markdown(result, command).encode())
+    plot(result, paths["png"])
+    return paths

@@ -1,0 +1,210 @@
+"""Run an experiment of ``plan.EXPERIMENTS``: worlds -> pre-training runs -> fine-tuning runs -> report.
+
+Layout under ``--out`` (runs are named by what determines them, so main, ablation and scale share the worlds
+and every run they have in common, and a second invocation only runs what is missing)::
+
+    worlds/{pretrain,finetune}/     nuScenes-format roots + index.npz + world.json (written last: complete)
+    pretrain/<variant>_p<steps>/    a `driveworld pretrain` run directory (+ cost.json: wall time)
+    finetune/<init>_f<steps>_fr<fraction>_s<seed>/   a `driveworld finetune` run directory (eval.json)
+    <experiment>.json / .md / .png  the report (``report.write_report``)
+
+A run counts as done when its ``eval.json`` exists (both commands write it last). An interrupted run is
+resumed from its latest checkpoint; one interrupted before its first checkpoint is started again. A run
+directory holding a different configuration than the one asked for is an error, never overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from driveworld.config import ConfigError, RunConfig, apply_overrides, diff_keys, from_yaml, run_preset
+from driveworld.experiment.plan import (
+    EXPERIMENTS,
+    WORLD_SEEDS,
+    Budget,
+    Pretraining,
+    Row,
+    finetune_dir_name,
+    pretrain_dir_name,
+)
+from driveworld.train.checkpoint import atomic_write_json, find_latest
+
+log = logging.getLogger(__name__)
+Say = Callable[[str], None]
+
+
+def _say(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def world_args(budget: Budget, which: str, root: Path) -> list[str]:
+    scenes = budget.pretrain_scenes if which == "pretrain" else budget.finetune_scenes
+    args = ["sim", "--preset", budget.world_preset, "--scenes", str(scenes), "--seed", str(WORLD_SEEDS[which]),
+            "--out", str(root), "--overwrite", "--quiet"]
+    if budget.keyframes is not None:
+        args += ["--keyframes", str(budget.keyframes)]
+    return args
+
+
+def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say) -> Path:
+    """The index of the ``which`` ("pretrain" / "finetune") world, generated unless a complete one with the
+    same generation arguments is there."""
+    from driveworld.cli import main as cli_main
+
+    root = out / "worlds" / which
+    args = world_args(budget, which, root)
+    stamp = root / "world.json"
+    if stamp.is_file():
+        if json.loads(stamp.read_text()).get("sim") == args:
+            return root / "index.npz"
+        raise ConfigError(f"{root} holds a world generated with other arguments ({stamp}); the experiment would "
+                          f"need `driveworld {' '.join(args)}`: use another --out")
+    say(f"[experiment] generating the {which} world: driveworld {' '.join(args)}")
+    start = time.monotonic()
+    prepare = ["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", "occ3d", "--out",
+               str(root / "index.npz")]
+    for argv in (args, prepare):
+        if cli_main(argv) != 0:
+            raise RuntimeError(f"`driveworld {' '.join(argv)}` failed")
+    atomic_write_json(stamp, {"sim": args, "prepare": prepare, "wall_s": time.monotonic() - start})
+    return root / "index.npz"
+
+
+def pretrain_config(p: Pretraining, budget: Budget, index: Path) -> RunConfig:
+    return apply_overrides(run_preset(budget.model_preset), [
+        f"data.root={index}", f"objective={p.objective}", f"train.steps={budget.pretrain_steps}", "train.seed=0",
+        "train.eval_every=0", f"train.eval_clips={budget.eval_clips}", *p.model, *budget.extra])
+
+
+def finetune_config(row: Row, budget: Budget, index: Path, init: str, seed: int) -> RunConfig:
+    model = row.pretraining.model if row.pretraining is not None else ()
+    return apply_overrides(run_preset(budget.model_preset), [
+        f"data.root={index}", f"train.steps={budget.finetune_steps}", f"train.seed={seed}", "train.eval_every=0",
+        f"downstream.init={init}", f"downstream.fraction={row.finetune_fraction}", *model, *budget.extra])
+
+
+def _prepare_run_dir(run: Path, cfg: RunConfig) -> bool | None:
+    """None: the run is complete; else whether to resume. Refuses a directory of another configuration."""
+    stored = run / "config.yaml"
+    if stored.is_file():
+        differs = diff_keys(from_yaml(stored.read_text()), cfg)
+        if differs:
+            raise ConfigError(f"{run} holds a run of another configuration (differs in {', '.join(differs)}): "
+                              f"remove it or choose another --out")
+    if (run / "eval.json").is_file():
+        return None
+    if find_latest(run) is not None:
+        return True
+    if run.exists():  # interrupted before its first checkpoint: nothing to keep
+        shutil.rmtree(run)
+    return False
+
+
+def _timed(run: Path, fn: Callable[[], dict]) -> dict:
+    """Run ``fn`` and add its wall time to ``run/cost.json`` (summed over resumed segments)."""
+    cost_path = run / "cost.json"
+    before = json.loads(cost_path.read_text())["wall_s"] if cost_path.is_file() else 0.0
+    start = time.monotonic()
+    result = fn()
+    if result["status"] != "completed":
+        raise RuntimeError(f"{run} stopped at step {result['step']} ({result['status']}); run the experiment "
+                           f"again to resume it")
+    atomic_write_json(cost_path, {"wall_s": before + time.monotonic() - start, "steps": result["step"]})
+    return result
+
+
+def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say: Say = _say) -> Path:
+    from driveworld.finetune import keep_fraction
+    from driveworld.pretrain import default_dataset_factory, run_pretrain
+
+    run = out / "pretrain" / pretrain_dir_name(p, budget)
+    cfg = pretrain_config(p, budget, index)
+    resume = _prepare_run_dir(run, cfg)
+    if resume is None:
+        return run
+
+    def factory(c: RunConfig, split: str):
+        dataset = default_dataset_factory(c, split)
+        if split == "train" and p.fraction < 1.0:
+            keep_fraction(dataset, p.fraction, seed=0)
+        return dataset
+
+    say(f"[experiment] pre-training {run.name} ({budget.pretrain_steps} steps{', resumed' if resume else ''})")
+    _timed(run, lambda: run_pretrain(cfg, run, resume=resume, dataset_factory=factory))
+    return run
+
+
+def ensure_finetune(row: Row, budget: Budget, index: Path, init: Path | None, seed: int, out: Path,
+                    say: Say = _say) -> Path:
+    from driveworld.finetune import run_finetune
+
+    run = out / "finetune" / finetune_dir_name(row, budget, seed)
+    cfg = finetune_config(row, budget, index, "scratch" if init is None else str(init), seed)
+    resume = _prepare_run_dir(run, cfg)
+    if resume is None:
+        return run
+    say(f"[experiment] fine-tuning {run.name} ({budget.finetune_steps} steps{', resumed' if resume else ''})")
+    _timed(run, lambda: run_finetune(cfg, run, resume=resume))
+    return run
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | Path, say: Say = _say) -> dict:
+    """Run (or complete) experiment ``name`` and return its results: per row, the pre-training run's cost and
+    occupancy scores and every seed's fine-tuning metrics."""
+    if name not in EXPERIMENTS:
+        raise ConfigError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")
+    if not seeds:
+        raise ConfigError("--seeds must be >= 1")
+    out = Path(out)
+    rows = EXPERIMENTS[name]
+    pre_index = ensure_world(budget, "pretrain", out, say)
+    ft_index = ensure_world(budget, "finetune", out, say)
+    pre_runs: dict[str, Path] = {}
+    for row in rows:
+        p = row.pretraining
+        if p is not None and p.name not in pre_runs:
+            pre_runs[p.name] = ensure_pretrain(p, budget, pre_index, out, say)
+    results = []
+    for row in rows:
+        init = None if row.pretraining is None else pre_runs[row.pretraining.name]
+        runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say) for seed in seeds]
+        entry: dict = {"name": row.name, "label": row.label, "flags": list(row.flags),
+                 "pretrain_fraction": 0.0 if row.pretraining is None else row.pretraining.fraction,
+                 "finetune_fraction": row.finetune_fraction, "seeds": list(seeds),
+                 "finetune": [{"seed": s, "run": str(r), **_read(r / "eval.json")}
+                              for s, r in zip(seeds, runs, strict=True)]}
+        if init is not None:
+            entry["pretrain"] = {"run": str(init), **_read(init / "cost.json"), "eval": _read(init / "eval.json")}
+        results.append(entry)
+    return {"experiment": name, "budget": budget.__dict__, "sizes": data_sizes(budget, pre_index, ft_index),
+            "rows": results}
+
+
+def data_sizes(budget: Budget, pre_index: Path, ft_index: Path) -> dict:
+    """Scenes and clips of the three splits (pre-training, fine-tuning, evaluation) for the report."""
+    from driveworld.data.dataset import ClipDataset
+
+    cfg = run_preset(budget.model_preset)
+    t, horizon = cfg.data.observe_steps, cfg.data.imagine_steps
+    sizes = {}
+    for key, index, split in (("pretrain", pre_index, "train"), ("finetune", ft_index, "train"),
+                              ("evaluation", ft_index, "val")):
+        try:
+            ds = ClipDataset(index, T=t, L=horizon, split=split, image_size=cfg.data.image_size,
+                             occ_size=cfg.data.occ_size, augment=False)
+        except Exception as err:  # a smoke world may have no val split: report it, do not fail the report
+            sizes[key] = {"split": split, "error": str(err)}
+            continue
+        scene_of = ds.index.arrays["scene"]
+        sizes[key] = {"world": index.parent.name, "split": split, "clips": len(ds),
+                      "scenes": len({int(scene_of[c]) for c in ds.clips})}
+    return sizes

@@ -1,0 +1,138 @@
+"""``driveworld experiment`` at the smoke budget: the machinery (worlds, runs, reuse, resume, refusals, report)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import yaml
+
+from driveworld.cli import main
+from driveworld.config import ConfigError
+from driveworld.experiment import plan, report, runner
+from driveworld.experiment.plan import EXPERIMENTS, resolve_budget
+
+SMOKE = resolve_budget("smoke")
+
+
+@pytest.fixture(scope="module")
+def smoke_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiment")
+    assert main(["--threads", "1", "experiment", "main", "--budget", "smoke", "--seeds", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
+    result = json.loads((smoke_out / "main.json").read_text())
+    assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld"]
+    for row in result["rows"]:
+        assert [f["seed"] for f in row["finetune"]] == [0, 1]
+        for f in row["finetune"]:
+            assert {"mAP", "NDS", "AMOTA", "IoU_drivable", "minADE", "L2_avg"} <= set(f), f
+    # the pre-trained rows start from their own pre-training run; scratch from nothing
+    assert "pretrain" not in result["rows"][0]
+    pre = result["rows"][2]["pretrain"]
+    assert pre["steps"] == SMOKE.pretrain_steps and pre["wall_s"] > 0 and "occ_miou_t0" in pre["eval"]
+    assert result["rows"][1]["pretrain"]["run"] != pre["run"]
+    for f in result["rows"][2]["finetune"]:
+        cfg = yaml.safe_load((smoke_out / "finetune" / f["run"].rsplit("/", 1)[1] / "config.yaml").read_text())
+        assert cfg["downstream"]["init"] == pre["run"] and cfg["train"]["seed"] == f["seed"]
+    assert result["sizes"]["evaluation"]["split"] == "val" and result["sizes"]["evaluation"]["clips"] > 0
+    md = (smoke_out / "main.md").read_text()
+    assert "driveworld experiment main --budget smoke --seeds 2" in md
+    assert "+ DriveWorld" in md and "Tab. 3" in md and " ± " in md
+    assert (smoke_out / "main.png").stat().st_size > 0
+
+
+def test_a_second_invocation_reuses_every_finished_run(smoke_out, capsys):
+    evals = sorted(smoke_out.glob("*/*/eval.json"))
+    before = {p: p.stat().st_mtime_ns for p in evals}
+    assert main(["--threads", "1", "experiment", "main", "--budget", "smoke", "--seeds", "2", "--out",
+                 str(smoke_out)]) == 0
+    assert "[experiment] fine-tuning" not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in evals} == before
+
+
+def test_scale_shares_the_common_runs_and_adds_the_rest(smoke_out, capsys):
+    assert main(["--threads", "1", "experiment", "scale", "--budget", "smoke", "--seeds", "1", "--out",
+                 str(smoke_out)]) == 0
+    printed = capsys.readouterr().out
+    assert "pre-training driveworld_half_p3" in printed and "pre-training driveworld_p3 " not in printed
+    result = json.loads((smoke_out / "scale.json").read_text())
+    fractions = [(r["pretrain_fraction"], r["finetune_fraction"]) for r in result["rows"]]
+    assert fractions == [(0.0, 1.0), (0.0, 0.75), (0.5, 1.0), (1.0, 0.75), (1.0, 1.0)]
+    assert "| 50% | 100% |" in (smoke_out / "scale.md").read_text()
+
+
+def test_a_run_of_another_configuration_is_refused_not_overwritten(smoke_out):
+    run = next((smoke_out / "finetune").glob("scratch_*_s0"))
+    text = (run / "config.yaml").read_text()
+    longer = resolve_budget("smoke", finetune_steps=SMOKE.finetune_steps + 1)
+    cfg = runner.finetune_config(EXPERIMENTS["main"][0], longer, smoke_out / "worlds" / "finetune" / "index.npz",
+                                 "scratch", 0)
+    with pytest.raises(ConfigError, match=r"another configuration \(differs in train.steps\)"):
+        runner._prepare_run_dir(run, cfg)
+    assert (run / "config.yaml").read_text() == text and (run / "eval.json").is_file()
+
+
+def test_a_world_generated_with_other_arguments_is_refused(smoke_out):
+    bigger = plan.Budget(**{**SMOKE.__dict__, "pretrain_scenes": SMOKE.pretrain_scenes + 1})
+    with pytest.raises(ConfigError, match="other arguments"):
+        runner.ensure_world(bigger, "pretrain", smoke_out)
+
+
+def test_interrupted_runs_resume_and_unstarted_ones_restart(tmp_path):
+    cfg = runner.finetune_config(EXPERIMENTS["main"][0], SMOKE, tmp_path / "index.npz", "scratch", 0)
+    empty = tmp_path / "empty"
+    (empty / "sub").mkdir(parents=True)
+    assert runner._prepare_run_dir(empty, cfg) is False and not empty.exists()
+    assert runner._prepare_run_dir(tmp_path / "absent", cfg) is False
+
+
+def test_every_ablation_variant_is_a_valid_configuration(tmp_path):
+    from driveworld.pretrain import build_model
+
+    for row in EXPERIMENTS["ablation"]:
+        if row.pretraining is not None:
+            cfg = runner.pretrain_config(row.pretraining, SMOKE, tmp_path / "i.npz")
+            assert (cfg.model.latent == "rssm") == row.flags[0]
+            assert (cfg.model.ssp, cfg.model.dmb, cfg.model.mln, cfg.model.task_prompt) == row.flags[1:]
+            build_model(cfg)
+        ft = runner.finetune_config(row, SMOKE, tmp_path / "i.npz", "scratch", 0)
+        assert ft.model.task_prompt == (row.pretraining is None or row.flags[4])
+
+
+def test_budget_errors_name_the_choice():
+    with pytest.raises(ConfigError, match="unknown budget 'huge'"):
+        resolve_budget("huge")
+    with pytest.raises(ConfigError, match="--finetune-steps must be >= 1"):
+        resolve_budget("cpu", finetune_steps=-1)
+    assert resolve_budget("cpu", pretrain_steps=7).pretrain_steps == 7
+
+
+def _fake(values_by_row: dict[str, list[float]], name: str = "ablation") -> dict:
+    rows = []
+    for row in EXPERIMENTS[name]:
+        vals = values_by_row.get(row.name, [])
+        rows.append({"name": row.name, "label": row.label, "flags": list(row.flags),
+                     "pretrain_fraction": 0.0 if row.pretraining is None else row.pretraining.fraction,
+                     "finetune_fraction": row.finetune_fraction, "seeds": list(range(len(vals))),
+                     "finetune": [{"seed": i, "mAP": v, "NDS": math.nan} for i, v in enumerate(vals)]})
+    return {"experiment": name, "budget": SMOKE.__dict__, "sizes": {}, "rows": rows}
+
+
+def test_tables_report_mean_and_sample_std_and_dash_for_missing():
+    assert report.mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)
+    assert report.cell([0.5]) == "0.500 ± 0.000"
+    table = report.ablation_table(_fake({"rssm": [0.1, 0.3], "scratch": [0.2]}))
+    lines = table.splitlines()
+    assert lines[0].startswith("| RSSM | SSP | DMB | MLN | Task Prompt | mAP↑ | NDS↑")
+    assert lines[3].startswith("| ✓ |  |  |  |  | 0.200 ± 0.141 | - |")  # rssm; NaN NDS prints '-'
+    assert lines[-1].startswith("|  | ✓ | ✓ | ✓ | ✓ | - |")  # full model, no seeds run
+
+
+def test_report_files_are_written(tmp_path):
+    paths = report.write_report(_fake({"scratch": [0.1, 0.2], "driveworld": [0.3]}, "scale"), tmp_path, "cmd")
+    assert json.loads(paths["json"].read_text())["command"] == "cmd"
+    assert "| 100% | 75% |" in paths["md"].read_text() and paths["png"].stat().st_size > 0
