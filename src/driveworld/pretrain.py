@@ -131,6 +131,8 @@ class OccupancyEvaluator:
             scores = metric.compute()
             name = "t0" if k == 0 else f"t+{k}"
             out[f"occ_miou_{name}"], out[f"occ_iou_{name}"] = scores["occ_miou"], scores["occ_iou"]
+            if k == 0:  # per-class IoU of the current frame: which classes the mIoU comes from
+                out.update({f"{key}_t0": v for key, v in scores.items() if key.startswith("occ_IoU_")})
         return out
 
 

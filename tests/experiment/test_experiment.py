@@ -43,6 +43,11 @@ def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
     assert "driveworld experiment main --budget smoke --seeds 2" in md
     assert "+ DriveWorld" in md and "Tab. 3" in md and " ± " in md
     assert (smoke_out / "main.png").stat().st_size > 0
+    # the label-only baselines are scored on the clips the pre-training runs are scored on
+    assert result["baselines"]["val_clips"] == pre["eval"]["val_clips"]
+    assert result["baselines"]["all_free_occ_iou_t0"] == 0.0 and "majority_occ_IoU_driveable_surface_t0" in \
+        result["baselines"]
+    assert "label prior: per-voxel majority" in md and "| driveable_surface |" in md
 
 
 def test_a_second_invocation_reuses_every_finished_run(smoke_out, capsys):

@@ -20,8 +20,10 @@ from driveworld.classes import FREE, NUM_OCC_CLASSES
 from driveworld.eval.occupancy3d import OccupancyMetrics
 
 
-def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, split: str = "val") -> dict[str, float]:
-    """Scores of both baselines on ``split`` (``train_every``: use every k-th train clip for the prior)."""
+def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, split: str = "val",
+                        max_clips: int = 0) -> dict[str, float]:
+    """Scores of both baselines on the first ``max_clips`` clips (0: all) of ``split``, as
+    ``pretrain.OccupancyEvaluator`` scores a model (``train_every``: use every k-th train clip for the prior)."""
     from driveworld.config import run_preset
     from driveworld.data.dataset import ClipDataset
 
@@ -35,11 +37,12 @@ def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, s
     counts = sum(torch.nn.functional.one_hot(train[i][keys.OCC].long(), NUM_OCC_CLASSES).sum(0)
                  for i in range(0, len(train), train_every))
     majority = counts.argmax(-1)
-    out: dict[str, float] = {"val_clips": float(len(val))}
+    n = len(val) if max_clips == 0 else min(max_clips, len(val))
+    out: dict[str, float] = {"val_clips": float(n)}
     t = d.observe_steps
     for name, predict in (("all_free", lambda g: torch.full_like(g, FREE)), ("majority", majority.expand_as)):
         per: dict[int, OccupancyMetrics] = {}
-        for i in range(len(val)):
+        for i in range(n):
             clip = val[i]
             for f in range(t - 1, clip[keys.OCC].shape[0]):
                 gt = clip[keys.OCC][f][None]
@@ -48,6 +51,8 @@ def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, s
         for k, metric in sorted(per.items()):
             scores, frame = metric.compute(), "t0" if k == 0 else f"t+{k}"
             out[f"{name}_occ_miou_{frame}"], out[f"{name}_occ_iou_{frame}"] = scores["occ_miou"], scores["occ_iou"]
+            if k == 0:
+                out.update({f"{name}_{key}_t0": v for key, v in scores.items() if key.startswith("occ_IoU_")})
     return out
 
 

@@ -109,29 +109,63 @@ def scale_table(result: dict) -> str:
     return _table(header, lines)
 
 
-def pretrain_table(result: dict) -> str:
-    """Each distinct pre-training run once: cost and its own occupancy scores on the pre-training world's val."""
-    seen, lines = set(), []
+def _fmt(value: object) -> str:
+    return "-" if not isinstance(value, (int, float)) or math.isnan(value) else f"{value:.3f}"
+
+
+def _last_future(ev: dict, prefix: str = "") -> str | None:
+    futures = [k for k in ev if k.startswith(f"{prefix}occ_miou_t+")]
+    return max(futures, key=lambda k: int(k.rsplit("+", 1)[1])) if futures else None
+
+
+def _pretrain_runs(result: dict) -> list[dict]:
+    seen, runs = set(), []
     for r in result["rows"]:
         pre = r.get("pretrain")
-        if not pre or pre["run"] in seen:
-            continue
-        seen.add(pre["run"])
+        if pre and pre["run"] not in seen:
+            seen.add(pre["run"])
+            runs.append(pre)
+    return runs
+
+
+def pretrain_table(result: dict) -> str:
+    """Each distinct pre-training run once, its cost and occupancy scores on the pre-training world's val clips,
+    under the label-only baselines scored on the same clips."""
+    lines = []
+    for pre in _pretrain_runs(result):
         ev = pre.get("eval", {})
-        futures = sorted((k for k in ev if k.startswith("occ_miou_t+")), key=lambda k: int(k.rsplit("+", 1)[1]))
-        last = futures[-1] if futures else None
-
-        def fmt(key: str | None, ev: dict = ev) -> str:
-            value = ev.get(key) if key else None
-            return "-" if not isinstance(value, (int, float)) or math.isnan(value) else f"{value:.3f}"
-
+        last = _last_future(ev)
         lines.append([Path(pre["run"]).name, str(pre.get("steps", "-")),
                       f"{pre['wall_s'] / 60:.1f}" if "wall_s" in pre else "-", ev.get("split", "-"),
-                      fmt("occ_miou_t0"), fmt("occ_iou_t0"), fmt(last), fmt(last and last.replace("miou", "iou"))])
+                      _fmt(ev.get("occ_miou_t0")), _fmt(ev.get("occ_iou_t0")), _fmt(ev.get(last) if last else None),
+                      _fmt(ev.get(last.replace("miou", "iou")) if last else None)])
     if not lines:
         return ""
+    base = result.get("baselines", {})
+    for name, label in (("majority", "label prior: per-voxel majority of train"), ("all_free", "all free")):
+        last = _last_future(base, f"{name}_")
+        lines.append([label, "-", "-", base.get("split", "-"), _fmt(base.get(f"{name}_occ_miou_t0")),
+                      _fmt(base.get(f"{name}_occ_iou_t0")), _fmt(base.get(last) if last else None),
+                      _fmt(base.get(last.replace("miou", "iou")) if last else None)])
     return _table(["pre-training run", "steps", "wall min", "scored on", "mIoU t0", "IoU t0", "mIoU last future",
                    "IoU last future"], lines)
+
+
+def per_class_table(result: dict) -> str:
+    """Current-frame IoU per class (%), each pre-training run against the per-voxel majority prior."""
+    runs = [(Path(p["run"]).name, p.get("eval", {})) for p in _pretrain_runs(result)]
+    base = result.get("baselines", {})
+    classes = sorted({k[len("occ_IoU_"):-len("_t0")] for _, ev in runs for k in ev if k.startswith("occ_IoU_")})
+    if not classes:
+        return ""
+    columns = [*runs, ("per-voxel majority", {k[len("majority_"):]: v for k, v in base.items()
+                                              if k.startswith("majority_")})]
+
+    def pct(v: object) -> str:
+        return "-" if not isinstance(v, (int, float)) or math.isnan(v) else f"{100 * v:.1f}"
+
+    lines = [[c, *(pct(ev.get(f"occ_IoU_{c}_t0")) for _, ev in columns)] for c in classes]
+    return _table(["class (IoU % at t0)", *(name for name, _ in columns)], lines)
 
 
 def sizes_text(result: dict) -> str:
@@ -154,6 +188,8 @@ def markdown(result: dict, command: str) -> str:
     body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result),
             "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result)}[name]()
     pre = pretrain_table(result)
+    if pre:
+        pre += "\n\n" + per_class_table(result)
     return head + "\n## Fine-tuned on the fine-tuning world, scored on its val split (mean ± std over seeds)\n\n" + \
         body + ("\n\n## Pre-training runs (occupancy on the pre-training world)\n\n" + pre if pre else "") + "\n"
 

@@ -153,6 +153,26 @@ def ensure_finetune(row: Row, budget: Budget, index: Path, init: Path | None, se
     return run
 
 
+def ensure_baselines(budget: Budget, index: Path, say: Say = _say) -> dict:
+    """The label-only occupancy baselines (``eval.baselines``) on the clips the pre-training runs are scored on
+    (the first ``eval_clips`` of the pre-training world's val split; its train split where val is empty)."""
+    from driveworld.data import DataError
+    from driveworld.eval.baselines import occupancy_baselines
+
+    path = index.parent / f"baselines_{budget.model_preset}_{budget.eval_clips}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    say("[experiment] scoring the label-only occupancy baselines")
+    try:
+        scores = {"split": "val", **occupancy_baselines(str(index), budget.model_preset, split="val",
+                                                        max_clips=budget.eval_clips)}
+    except DataError:
+        scores = {"split": "train", **occupancy_baselines(str(index), budget.model_preset, split="train",
+                                                          max_clips=budget.eval_clips)}
+    atomic_write_json(path, scores)
+    return scores
+
+
 def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
@@ -185,8 +205,9 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
         if init is not None:
             entry["pretrain"] = {"run": str(init), **_read(init / "cost.json"), "eval": _read(init / "eval.json")}
         results.append(entry)
+    baselines = ensure_baselines(budget, pre_index, say) if pre_runs else {}
     return {"experiment": name, "budget": budget.__dict__, "sizes": data_sizes(budget, pre_index, ft_index),
-            "rows": results}
+            "baselines": baselines, "rows": results}
 
 
 def data_sizes(budget: Budget, pre_index: Path, ft_index: Path) -> dict:
