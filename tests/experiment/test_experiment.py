@@ -25,7 +25,7 @@ def smoke_out(tmp_path_factory):
 
 def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
     result = json.loads((smoke_out / "main.json").read_text())
-    assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld"]
+    assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld", "driveworld_ego"]
     for row in result["rows"]:
         assert [f["seed"] for f in row["finetune"]] == [0, 1]
         for f in row["finetune"]:
@@ -34,7 +34,10 @@ def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
     assert "pretrain" not in result["rows"][0]
     pre = result["rows"][2]["pretrain"]
     assert pre["steps"] == SMOKE.pretrain_steps and pre["wall_s"] > 0 and "occ_miou_t0" in pre["eval"]
-    assert result["rows"][1]["pretrain"]["run"] != pre["run"]
+    assert result["rows"][1]["pretrain"]["run"] != pre["run"] == result["rows"][3]["pretrain"]["run"]
+    ego = yaml.safe_load((smoke_out / "finetune" / result["rows"][3]["finetune"][0]["run"].rsplit("/", 1)[1] /
+                          "config.yaml").read_text())
+    assert ego["downstream"]["use_ego_status"] is True and "_ego_s0" in result["rows"][3]["finetune"][0]["run"]
     for f in result["rows"][2]["finetune"]:
         cfg = yaml.safe_load((smoke_out / "finetune" / f["run"].rsplit("/", 1)[1] / "config.yaml").read_text())
         assert cfg["downstream"]["init"] == pre["run"] and cfg["train"]["seed"] == f["seed"]

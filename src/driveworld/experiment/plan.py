@@ -68,6 +68,8 @@ class Row:
     pretraining: Pretraining | None
     finetune_fraction: float = 1.0
     flags: tuple[bool, bool, bool, bool, bool] = (False, False, False, False, False)
+    finetune: tuple[str, ...] = ()  # extra fine-tuning overrides (then ``tag`` names the variant in run names)
+    tag: str = ""
 
 
 _NO_PROMPT = "model.task_prompt=false"
@@ -81,11 +83,14 @@ SSP_DMB_MLN = Pretraining("mssm_ssp_dmb_mln", model=(_NO_PROMPT,))
 HALF = Pretraining("driveworld_half", fraction=0.5)
 
 EXPERIMENTS: dict[str, tuple[Row, ...]] = {
-    # Tabs. 3-8: no pre-training, single-frame 3D occupancy pre-training (OccNet-style), DriveWorld.
+    # Tabs. 3-8: no pre-training, single-frame 3D occupancy pre-training (OccNet-style), DriveWorld; and
+    # DriveWorld with the planner fed the ego status (the AD-MLP critique: open-loop L2 is won from it).
     "main": (
         Row("scratch", "No pre-training", None),
         Row("occ_single_frame", "+ 3D occupancy (single frame)", OCC),
         Row("driveworld", "+ DriveWorld", FULL, flags=(False, True, True, True, True)),
+        Row("driveworld_ego", "+ DriveWorld, planner with ego status", FULL, flags=(False, True, True, True, True),
+            finetune=("downstream.use_ego_status=true",), tag="ego"),
     ),
     # Tab. 1, top to bottom.
     "ablation": (
@@ -127,4 +132,6 @@ def finetune_dir_name(row: Row, budget: Budget, seed: int) -> str:
     """Runs are named by what determines them, so tables sharing a row (main, ablation and scale all have
     "scratch" and "driveworld") share its runs."""
     pre = "scratch" if row.pretraining is None else pretrain_dir_name(row.pretraining, budget)
-    return f"{pre}_f{budget.finetune_steps}_fr{row.finetune_fraction:g}_s{seed}"
+    if row.finetune and not row.tag:
+        raise ValueError(f"row {row.name!r} has fine-tuning overrides but no tag to name its runs")
+    return f"{pre}_f{budget.finetune_steps}_fr{row.finetune_fraction:g}{'_' + row.tag if row.tag else ''}_s{seed}"

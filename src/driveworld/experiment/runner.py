@@ -85,7 +85,8 @@ def finetune_config(row: Row, budget: Budget, index: Path, init: str, seed: int)
     model = row.pretraining.model if row.pretraining is not None else ()
     return apply_overrides(run_preset(budget.model_preset), [
         f"data.root={index}", f"train.steps={budget.finetune_steps}", f"train.seed={seed}", "train.eval_every=0",
-        f"downstream.init={init}", f"downstream.fraction={row.finetune_fraction}", *model, *budget.extra])
+        f"downstream.init={init}", f"downstream.fraction={row.finetune_fraction}", *model, *budget.extra,
+        *row.finetune])
 
 
 def _prepare_run_dir(run: Path, cfg: RunConfig) -> bool | None:
