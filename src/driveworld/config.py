@@ -286,7 +286,12 @@ def to_yaml(cfg: RunConfig) -> str:
 
 
 def from_yaml(text: str) -> RunConfig:
-    data = yaml.safe_load(text) or {}
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"line {mark.line + 1} column {mark.column + 1}: " if mark is not None else ""
+        raise ConfigError(f"not valid YAML: {where}{getattr(err, 'problem', None) or err}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"a run config is a YAML mapping, got {type(data).__name__}")
     return from_dict(data)
@@ -294,7 +299,11 @@ def from_yaml(text: str) -> RunConfig:
 
 def load_config(path: str | Path) -> RunConfig:
     try:
-        return from_yaml(Path(path).read_text())
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: cannot read the config file ({type(err).__name__}: {err})") from None
+    try:
+        return from_yaml(text)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
 

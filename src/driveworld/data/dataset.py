@@ -22,6 +22,7 @@ bad input                           detected     message names
 ==================================  ===========  ==============================================================
 scene shorter than T + L            __init__     scene, its keyframes, T + L
 non-finite pose / calibration       __init__     scene, sample token, field (ego2global, cam2ego, ...)
+non-rigid pose / cam2ego            __init__     scene, sample token, field, its deviation from a rotation
 non-finite action                   __init__     scene, sample token
 problem recorded by prepare         __init__     the recorded problem (missing file, NaN pose, ...)
 actions not from CAN, require_can   __init__     scene, sample token, the CAN files expected
@@ -48,7 +49,7 @@ from torch.utils.data import Dataset
 
 from driveworld import keys
 from driveworld.data import DataError
-from driveworld.data.index import ClipIndex
+from driveworld.data.index import RIGID_TOL, ClipIndex, rigid_deviation
 from driveworld.data.maps import DEFAULT_RANGE, rasterizer
 from driveworld.data.occupancy import OCC_READERS, OccLabels, resample
 from driveworld.data.transforms import ImageAug, apply
@@ -87,6 +88,9 @@ class ClipDataset(Dataset):
         self.augment, self.on_error, self.max_boxes, self.flow = augment, on_error, max_boxes, flow
         self.require_can, self.seed = require_can, seed
         self.grid = self.index.grid if occ_size is None else self.index.grid.resampled(occ_size)
+        a = self.index.arrays  # how far each pose is from a rigid transform (NaN where it is not finite)
+        self._pose_dev = rigid_deviation(a["ego2global"])
+        self._cam_dev = rigid_deviation(a["cam2ego"]).max(axis=1, initial=0.0)
         self.skipped = 0
         self._bad: set[int] = set()
         self._maps: dict[str, object] = {}
@@ -135,6 +139,11 @@ class ClipDataset(Dataset):
             for name, value in checks:
                 if not np.isfinite(value).all():
                     return f"{where}: {name} is not finite in {self.index.path}"
+            rigid = [("ego2global", self._pose_dev[f])] + ([("cam2ego", self._cam_dev[f])] if observed else [])
+            for name, dev in rigid:
+                if dev > RIGID_TOL:
+                    return (f"{where}: {name} is not a rigid transform in {self.index.path} (deviates by {dev:.3g} "
+                            f"from an orthonormal rotation with det 1 and last row 0 0 0 1; tolerance {RIGID_TOL})")
             if self.require_can and not a["action_from_can"][f]:
                 return (f"{where}: no CAN message at or before the sample (actions come from ego poses); "
                         f"require_can needs {self.root}/can_bus/{scene}_pose.json and _steeranglefeedback.json")

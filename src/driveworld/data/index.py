@@ -45,10 +45,12 @@ from pathlib import Path
 import numpy as np
 
 from driveworld.data import DataError
-from driveworld.data.occupancy import Grid
+from driveworld.data.occupancy import GRIDS, Grid
 
 SCHEMA_VERSION = 1
 META_MEMBER = "index.json"
+META_KEYS = ("dataroot", "occ", "occ_grid", "cameras", "scenes", "samples")
+RIGID_TOL = 1e-3  # max deviation of R^T R from I, of det R from 1 and of the last row from (0, 0, 0, 1)
 ARRAYS: dict[str, tuple[str, int]] = {  # name -> (dtype, ndim)
     "timestamps": ("int64", 1),
     "scene": ("int64", 1),
@@ -63,6 +65,22 @@ ARRAYS: dict[str, tuple[str, int]] = {  # name -> (dtype, ndim)
     "box_labels": ("int64", 1),
     "box_ids": ("int64", 1),
 }
+
+
+def rigid_deviation(poses: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) transforms -> (...) float64: how far each is from a rigid transform (rotation + translation).
+
+    The largest of |R^T R - I|, |det R - 1| and |last row - (0, 0, 0, 1)|; NaN where the pose is not finite.
+    A non-unit quaternion, a scaled, sheared or reflected rotation shows here; more than :data:`RIGID_TOL` is
+    not a pose.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    rot = poses[..., :3, :3]
+    gram = np.abs(np.swapaxes(rot, -1, -2) @ rot - np.eye(3)).max(axis=(-2, -1))
+    with np.errstate(invalid="ignore"):  # NaN poses (recorded as not finite elsewhere) give NaN
+        det = np.abs(np.linalg.det(rot) - 1.0)
+    row = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
+    return np.maximum(np.maximum(gram, det), row)
 
 
 def write_index(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
@@ -106,6 +124,8 @@ class ClipIndex:
         try:
             with zipfile.ZipFile(path) as zf:
                 meta = json.loads(zf.read(META_MEMBER))
+                if not isinstance(meta, dict):
+                    raise DataError(f"{path}: {META_MEMBER} holds a {type(meta).__name__}, expected an object")
                 version = meta.get("schema_version")
                 if version != SCHEMA_VERSION:
                     raise DataError(f"{path}: index schema version {version!r}, this driveworld reads version "
@@ -129,6 +149,11 @@ class ClipIndex:
         return index
 
     def _check(self) -> None:
+        missing = [k for k in META_KEYS if k not in self.meta]
+        if missing:
+            raise DataError(f"{self.path}: {META_MEMBER} lacks {missing}, expected the keys {list(META_KEYS)}")
+        if self.meta["occ"] not in GRIDS:
+            raise DataError(f"{self.path}: occ {self.meta['occ']!r}, expected one of {sorted(GRIDS)}")
         s, a = len(self.samples), self.arrays
         per_sample = ("timestamps", "scene", "ego2global", "intrinsics", "cam2ego", "actions", "action_from_can",
                       "command")
@@ -136,6 +161,20 @@ class ClipIndex:
         b = int(a["box_offsets"][-1]) if len(a["box_offsets"]) else -1
         if bad or len(a["box_offsets"]) != s + 1 or any(len(a[n]) != b for n in ("boxes", "box_labels", "box_ids")):
             raise DataError(f"{self.path}: inconsistent index: {s} samples, arrays {bad or 'box_*'} disagree")
+        n = len(self.cameras)
+        shapes = {"ego2global": (s, 4, 4), "intrinsics": (s, n, 3, 3), "cam2ego": (s, n, 4, 4), "actions": (s, 2),
+                  "boxes": (b, 9)}
+        for name, shape in shapes.items():
+            if a[name].shape != shape:
+                raise DataError(f"{self.path}: array {name} has shape {a[name].shape}, expected {shape} ({s} samples, "
+                                f"{n} cameras {self.cameras})")
+        for sample in self.samples:
+            if len(sample.get("cams", ())) != n:
+                raise DataError(f"{self.path}: sample {sample.get('token', '?')} lists {len(sample.get('cams', ()))} "
+                                f"camera images, expected {n} (one per camera of {META_MEMBER}: {self.cameras})")
+        if a["scene"].size and (a["scene"].min() < 0 or a["scene"].max() >= len(self.scenes)):
+            raise DataError(f"{self.path}: array scene holds {int(a['scene'].min())}..{int(a['scene'].max())}, "
+                            f"expected indices into the {len(self.scenes)} scenes")
 
     @property
     def dataroot(self) -> Path:

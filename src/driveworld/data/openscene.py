@@ -98,12 +98,26 @@ def _boxes(anns: dict, lidar2ego: np.ndarray) -> tuple[np.ndarray, np.ndarray, l
     return rows, labels, [str(tracks[i]) for i in keep]
 
 
+def _matrix(owner: dict, key: str, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """``owner[key]`` as a float64 array of ``shape``, or DataError naming the field and the shape expected."""
+    value = owner.get(key)
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        array = None
+    if value is None or array is None or array.shape != shape:
+        found = "missing" if value is None else f"of shape {getattr(array, 'shape', '?')}"
+        raise DataError(f"{where}: {key} is {found}, expected a {' x '.join(map(str, shape))} array")
+    return array
+
+
 def _occ_path(path: str | None) -> str | None:
     return Path(path).as_posix() if path else None
 
 
 def _sample(split: str, frame: dict, where: str) -> SampleRecord:
-    lidar2ego = np.asarray(frame["lidar2ego"], dtype=np.float64)
+    lidar2ego = _matrix(frame, "lidar2ego", (4, 4), where)
+    ego2global = _matrix(frame, "ego2global", (4, 4), where)
     camera_problems = []
     cams, intrinsics, cam2ego = [], [], []
     for ch in CAMERAS:
@@ -114,9 +128,21 @@ def _sample(split: str, frame: dict, where: str) -> SampleRecord:
             intrinsics.append(np.full((3, 3), np.nan))
             cam2ego.append(np.full((4, 4), np.nan))
             continue
-        cams.append(f"sensor_blobs/{split}/{cam['data_path']}")
-        intrinsics.append(np.asarray(cam["cam_intrinsic"], dtype=np.float64))
-        cam2lidar = _rigid(np.asarray(cam["sensor2lidar_rotation"]), np.asarray(cam["sensor2lidar_translation"]))
+        try:
+            image = f"sensor_blobs/{split}/{cam['data_path']}"
+            intrinsic = _matrix(cam, "cam_intrinsic", (3, 3), f"{where} camera {ch}")
+            cam2lidar = _rigid(_matrix(cam, "sensor2lidar_rotation", (3, 3), f"{where} camera {ch}"),
+                               _matrix(cam, "sensor2lidar_translation", (3,), f"{where} camera {ch}"))
+        except (DataError, KeyError) as err:  # a calibration problem spoils this camera only
+            camera_problems.append(str(err) if isinstance(err, DataError) else
+                                   f"{where}: camera {ch} lacks {err}, expected data_path, cam_intrinsic, "
+                                   "sensor2lidar_rotation and sensor2lidar_translation")
+            cams.append("")
+            intrinsics.append(np.full((3, 3), np.nan))
+            cam2ego.append(np.full((4, 4), np.nan))
+            continue
+        cams.append(image)
+        intrinsics.append(intrinsic)
         cam2ego.append(lidar2ego @ cam2lidar)
     boxes, labels, instances = _boxes(frame.get("anns", {}), lidar2ego)
     can = np.asarray(frame.get("can_bus", np.full(18, np.nan)), dtype=np.float64)
@@ -125,7 +151,7 @@ def _sample(split: str, frame: dict, where: str) -> SampleRecord:
     slot = int(np.argmax(one_hot)) if one_hot.any() else 3
     return SampleRecord(
         token=str(frame["token"]), timestamp=int(frame["timestamp"]),
-        ego2global=np.asarray(frame["ego2global"], dtype=np.float64), cams=cams,
+        ego2global=ego2global, cams=cams,
         intrinsics=np.stack(intrinsics), cam2ego=np.stack(cam2ego), boxes=boxes, labels=labels,
         instances=instances, occ=_occ_path(frame.get("occ_gt_final_path")),
         flow=_occ_path(frame.get("flow_gt_final_path")),

@@ -17,7 +17,8 @@ track ids, occupancy (+ flow) paths, actions (``driveworld.data.actions``), the 
 * Splits: ``splits.json`` ({"train": [...], "val": [...]}) where present, else the devkit's
   ``create_splits_scenes`` (``mini_train`` / ``mini_val`` for versions containing "mini"); OpenScene scenes
   take the name of their ``meta_datas/<split>`` folder. Scenes in no split are "unknown".
-* Problems (a missing image or label file, a non-finite pose, calibration, box or action): with
+* Problems (a missing image or label file, a non-finite or non-rigid pose, missing, malformed or non-finite
+  calibration, a non-finite box or action, an empty scene): with
   ``on_error="raise"`` the first one raises DataError; with "skip" every one is logged and recorded in the
   sample's ``problems`` (or ``image_problems`` for its cameras, which matter only where the sample is an
   observed frame), and ``ClipDataset`` refuses or skips the clips that need it.
@@ -38,7 +39,7 @@ from driveworld import __version__
 from driveworld.classes import CAMERAS, LIDAR, NUSC_DETECTION_CLASSES
 from driveworld.data import DataError
 from driveworld.data.actions import scene_actions
-from driveworld.data.index import SampleRecord, SceneSamples, write_index
+from driveworld.data.index import RIGID_TOL, SampleRecord, SceneSamples, rigid_deviation, write_index
 from driveworld.data.maps import map_source
 from driveworld.data.occupancy import GRIDS
 from driveworld.sim.ego import driving_command
@@ -49,11 +50,29 @@ STRAIGHT = 2
 
 
 def _pose(record: dict) -> np.ndarray:
-    """A nuScenes record's (rotation w, x, y, z; translation) as a 4x4 transform."""
+    """A nuScenes record's (rotation w, x, y, z; translation) as a 4x4 transform.
+
+    pyquaternion would silently normalise a quaternion that is not unit; its matrix is scaled by |q|^2 instead,
+    so that the pose is not rigid and ``_check_sample`` reports it (a zero quaternion gives a zero rotation)."""
+    q = np.asarray(record["rotation"], dtype=np.float64)
     pose = np.eye(4)
-    pose[:3, :3] = Quaternion(record["rotation"]).rotation_matrix
+    norm = float(np.linalg.norm(q))
+    pose[:3, :3] = Quaternion(q).rotation_matrix
+    if not abs(norm - 1.0) <= RIGID_TOL:
+        pose[:3, :3] *= norm ** 2
     pose[:3, 3] = record["translation"]
     return pose
+
+
+def _intrinsic(calib: dict, channel: str, where: str) -> tuple[np.ndarray, str | None]:
+    """A calibrated_sensor record's 3 x 3 camera matrix, or NaNs and the problem."""
+    value = calib.get("camera_intrinsic")
+    k = np.asarray(value if value is not None else [], dtype=np.float64)
+    if k.shape == (3, 3):
+        return k, None
+    found = "no camera_intrinsic" if value is None else f"camera_intrinsic {value!r}"
+    return np.full((3, 3), np.nan), (f"{where}: {channel} calibrated_sensor {calib.get('token', '?')} has {found}, "
+                                     "expected a 3 x 3 camera matrix (calibrated_sensor.json)")
 
 
 def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> SampleRecord:
@@ -75,7 +94,9 @@ def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> Sample
         calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         cam_ego2global = _pose(nusc.get("ego_pose", sd["ego_pose_token"]))
         cams.append(sd["filename"])
-        intrinsics.append(np.asarray(calib["camera_intrinsic"], dtype=np.float64))
+        k, problem = _intrinsic(calib, ch, where)
+        camera_problems += [problem] if problem else []
+        intrinsics.append(k)
         cam2ego.append(global2ego @ cam_ego2global @ _pose(calib))
     rows, labels, instances = [], [], []
     for token in sample["anns"]:
@@ -122,7 +143,10 @@ def read_nuscenes_root(root: Path, version: str, occ: str) -> list[SceneSamples]
 
     try:
         nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
-    except (AssertionError, FileNotFoundError, KeyError, ValueError) as err:
+    except KeyError as err:
+        raise DataError(f"{root}: the nuScenes devkit cannot open version {version!r}: "
+                        f"{_dangling(root / version, str(err.args[0]) if err.args else '')}") from None
+    except (AssertionError, FileNotFoundError, ValueError) as err:
         raise DataError(f"{root}: the nuScenes devkit cannot open version {version!r} ({err})") from None
     can_api = NuScenesCanBus(dataroot=str(root)) if (root / "can_bus").is_dir() else None
     splits = _splits(root, version)
@@ -139,11 +163,36 @@ def read_nuscenes_root(root: Path, version: str, occ: str) -> list[SceneSamples]
     return scenes
 
 
+def _dangling(tables: Path, token: str) -> str:
+    """What refers to ``token``, which the devkit found in no table (a missing calibrated_sensor, ego_pose, ...)."""
+    for path in sorted(tables.glob("*.json")):
+        try:
+            records = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        for record in records if isinstance(records, list) else []:
+            for field, value in record.items() if isinstance(record, dict) else ():
+                if field.endswith("_token") and value == token:
+                    return (f"{path.name} record {record.get('token', '?')} has {field} {token!r}, but "
+                            f"{field.removesuffix('_token')}.json holds no record with that token")
+    return f"no record with token {token!r} (KeyError)"
+
+
+def _read_json(path: Path) -> object:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:  # json.JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise DataError(f"{path}: not readable JSON ({type(err).__name__}: {err})") from None
+
+
 def _splits(root: Path, version: str) -> dict[str, str]:
     """scene name -> split, from ``splits.json`` or the devkit's official splits."""
     path = root / "splits.json"
     if path.is_file():
-        table = json.loads(path.read_text())
+        table = _read_json(path)
+        if not isinstance(table, dict) or not all(isinstance(v, list) for v in table.values()):
+            raise DataError(f"{path}: expected an object of split name -> list of scene names, e.g. "
+                            '{"train": ["scene-0001"], "val": []}')
     else:
         from nuscenes.utils.splits import create_splits_scenes
 
@@ -183,6 +232,12 @@ def _check_sample(root: Path, sample: SampleRecord, where: str) -> tuple[list[st
     for name, value in (("intrinsics", sample.intrinsics), ("cam2ego", sample.cam2ego)):
         if not np.isfinite(value).all():
             image_problems.append(f"{where}: {name} is not finite")
+    for name, value, out in (("ego2global", sample.ego2global, problems), ("cam2ego", sample.cam2ego, image_problems)):
+        dev = float(np.nanmax(rigid_deviation(value), initial=0.0))
+        if dev > RIGID_TOL:
+            out.append(f"{where}: {name} is not a rigid transform (deviates by {dev:.3g} from an orthonormal "
+                       f"rotation with det 1 and last row 0 0 0 1; tolerance {RIGID_TOL}): nuScenes rotations must be "
+                       "unit quaternions (w, x, y, z), OpenScene ones rotation matrices")
     missing = [p for p in sample.cams if p and not (root / p).is_file()]
     image_problems += [f"{where}: file {root / p} is missing" for p in missing]
     missing = [p for p in (sample.occ, sample.flow) if p and not (root / p).is_file()]
@@ -198,6 +253,11 @@ def _assemble(root: Path, scenes: list[SceneSamples], meta_json: dict, on_error:
     offsets = [0]
     for scene in scenes:
         if not scene.samples:
+            problem = (f"scene {scene.name}: no samples, expected at least one keyframe (nuScenes: scene.json's "
+                       "first_sample_token names the first)")
+            if on_error == "raise":
+                raise DataError(problem)
+            log.warning("%s (left out of the index)", problem)
             continue
         ego2global = np.stack([s.ego2global for s in scene.samples])
         timestamps = np.array([s.timestamp for s in scene.samples], dtype=np.int64)
@@ -262,7 +322,9 @@ def build_index(dataroot: Path, version: str, occ: str, out: Path, split: str | 
         raise DataError(f"{root}: a {fmt} root goes with --occ {'occ3d' if fmt == 'nuscenes' else 'openscene'}, "
                         f"not {occ!r}")
     meta_path = root / "driveworld_meta.json"
-    meta_json = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    meta_json = _read_json(meta_path) if meta_path.is_file() else {}
+    if not isinstance(meta_json, dict):
+        raise DataError(f"{meta_path}: expected a JSON object, got {type(meta_json).__name__}")
     if fmt == "nuscenes":
         scenes = read_nuscenes_root(root, version, occ)
     else:

@@ -10,11 +10,14 @@ A checkpoint of step s in ``<run>/checkpoints/`` is three files:
 plus ``latest``, a text file naming the newest one. Each file is written to a temporary name in the same
 directory, fsynced and renamed over its final name (``os.replace`` is atomic on POSIX); the sidecar is written
 last and is what makes a checkpoint exist, so a crash mid-save leaves the previous checkpoint the latest
-complete one. Older checkpoints beyond ``keep_last`` are removed sidecar first, for the same reason.
+complete one. Older checkpoints beyond ``keep_last`` are removed sidecar first, for the same reason. A write
+that fails (disk full, quota, I/O error) raises :class:`CheckpointWriteError` naming the file and the previous
+checkpoint, which is still the latest; the failed step's own files are removed (its sidecar never existed).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import functools
 import io
@@ -37,6 +40,10 @@ _NAME = re.compile(r"^step_(\d{7,})\.json$")
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, incomplete, or not safe to load."""
+
+
+class CheckpointWriteError(CheckpointError, OSError):
+    """Writing a checkpoint failed (an OSError: ``errno`` is the cause's, e.g. ENOSPC); the previous one stands."""
 
 
 @dataclass
@@ -105,22 +112,51 @@ def save_checkpoint(directory: Path, step: int, weights: dict[str, torch.Tensor]
     """Write checkpoint ``step`` atomically, point ``latest`` at it, prune to ``keep_last``; returns the
     .safetensors path. ``meta`` (JSON-serialisable) goes into the sidecar with the step, time and git hash."""
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     stem = f"step_{step:07d}"
     weights_path, state_path = directory / f"{stem}.safetensors", directory / f"{stem}.state.pt"
-    atomic_write(weights_path, save(_cpu_tensors(weights), metadata={"step": str(step)}))
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    atomic_write(state_path, buf.getvalue())
-    sidecar = {**meta, "step": step, "format": FORMAT_VERSION, "git_hash": git_hash(),
-               "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               "weights": weights_path.name, "state": state_path.name}
-    atomic_write_json(directory / f"{stem}.json", sidecar)
-    atomic_write(directory / LATEST, f"{stem}\n".encode())
+    target = directory
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        target = weights_path
+        atomic_write(weights_path, save(_cpu_tensors(weights), metadata={"step": str(step)}))
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        target = state_path
+        atomic_write(state_path, buf.getvalue())
+        sidecar = {**meta, "step": step, "format": FORMAT_VERSION, "git_hash": git_hash(),
+                   "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                   "weights": weights_path.name, "state": state_path.name}
+        target = directory / f"{stem}.json"
+        atomic_write_json(target, sidecar)
+        target = directory / LATEST
+        atomic_write(target, f"{stem}\n".encode())
+    except OSError as err:
+        raise _write_failed(directory, step, target, err) from err
     for old in complete_checkpoints(directory)[:-keep_last]:
         for suffix in (".json", ".safetensors", ".state.pt"):  # sidecar first: never a half-visible checkpoint
             (directory / f"step_{old:07d}{suffix}").unlink(missing_ok=True)
     return weights_path
+
+
+def _write_failed(directory: Path, step: int, target: Path, err: OSError) -> CheckpointWriteError:
+    """The error of a failed save; removes the failed step's files unless its sidecar (written last) exists."""
+    stem = directory / f"step_{step:07d}"
+    if not stem.with_suffix(".json").exists():
+        for suffix in (".safetensors", ".state.pt"):
+            with contextlib.suppress(OSError):
+                stem.with_suffix(suffix).unlink(missing_ok=True)
+    try:
+        previous = find_latest(directory)
+    except OSError:
+        previous = None
+    cause = err.strerror or str(err) or type(err).__name__
+    error = CheckpointWriteError(
+        f"checkpoint of step {step} not saved: writing {target} failed ({type(err).__name__}"
+        f"{f' errno {err.errno}' if err.errno else ''}: {cause}); "
+        + (f"the previous checkpoint {previous} is still the latest complete one" if previous else
+           "there is no earlier checkpoint") + " (free disk space, then resume)")
+    error.errno = err.errno  # (strerror / filename stay unset: OSError.__str__ would replace the message)
+    return error
 
 
 def complete_checkpoints(directory: Path) -> list[int]:
@@ -143,7 +179,10 @@ def find_latest(directory: Path) -> Path | None:
     steps = complete_checkpoints(directory)
     pointer = directory / LATEST
     if pointer.exists():
-        name = pointer.read_text().strip()
+        try:  # a torn or garbage pointer is as good as none
+            name = pointer.read_bytes().decode("utf-8", "replace").strip()
+        except OSError:
+            name = ""
         m = re.fullmatch(r"step_(\d{7,})", name)
         if m and int(m.group(1)) in steps:
             return directory / f"{name}.safetensors"
@@ -195,9 +234,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     sidecar = stem.with_suffix(".json")
     if not sidecar.exists():
         raise CheckpointError(f"{path}: no sidecar {sidecar.name}; the checkpoint is incomplete")
-    meta = json.loads(sidecar.read_text())
+    try:
+        meta = json.loads(sidecar.read_text())
+        step = int(meta["step"])
+    except (OSError, ValueError, TypeError, KeyError) as err:  # JSONDecodeError is a ValueError
+        raise CheckpointError(f"{sidecar}: not a checkpoint sidecar (expected a JSON object with an integer "
+                              f"'step'; {type(err).__name__}: {err})") from None
     weights = load_weights(stem.with_suffix(".safetensors"))
     state = safe_torch_load(stem.with_suffix(".state.pt"))
     if not isinstance(state, dict):
         raise CheckpointError(f"{stem}.state.pt: expected a dict of training state")
-    return Checkpoint(int(meta["step"]), weights, state, meta, stem.with_suffix(".safetensors"))
+    return Checkpoint(step, weights, state, meta, stem.with_suffix(".safetensors"))
