@@ -73,6 +73,17 @@ def test_scale_shares_the_common_runs_and_adds_the_rest(smoke_out, capsys):
     assert "| 50% | 100% |" in (smoke_out / "scale.md").read_text()
 
 
+def test_report_only_runs_nothing_and_counts_the_seeds_it_has(smoke_out, capsys):
+    assert main(["experiment", "main", "--budget", "smoke", "--seeds", "3", "--out", str(smoke_out),
+                 "--report-only"]) == 0
+    printed = capsys.readouterr().out
+    assert "[experiment] fine-tuning" not in printed and not list((smoke_out / "finetune").glob("*_s2"))
+    assert " (2/3)" in printed and "--report-only" in (smoke_out / "main.md").read_text()
+    # restore the two-seed report the other tests read
+    assert main(["experiment", "main", "--budget", "smoke", "--seeds", "2", "--out", str(smoke_out),
+                 "--report-only"]) == 0
+
+
 def test_a_run_of_another_configuration_is_refused_not_overwritten(smoke_out):
     run = next((smoke_out / "finetune").glob("scratch_*_s0"))
     text = (run / "config.yaml").read_text()

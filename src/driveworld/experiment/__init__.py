@@ -7,8 +7,9 @@
 
 The three share worlds and the runs they have in common when given the same ``--out``; running a command again
 resumes interrupted runs and skips finished ones, so an experiment can be stopped (Ctrl-C, SIGTERM) and
-continued. Writes ``<experiment>.json``, ``.md`` (the tables, with the command that made them) and ``.png``.
-See ``plan`` for the budgets, variants and data splits and ``report`` for the tables.
+continued; ``--report-only`` writes the tables from what has finished so far. Writes ``<experiment>.json``,
+``.md`` (the tables, with the command that made them) and ``.png``. See ``plan`` for the budgets, variants and
+data splits and ``report`` for the tables.
 """
 
 from __future__ import annotations
@@ -27,14 +28,15 @@ from driveworld.experiment.runner import run_experiment
 def cmd_experiment(args: argparse.Namespace) -> int:
     try:
         budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps)
-        result = run_experiment(args.name, budget, list(range(args.seeds)), args.out)
+        result = run_experiment(args.name, budget, list(range(args.seeds)), args.out, report_only=args.report_only)
     except ConfigError as err:
         print(f"driveworld experiment: error: {err}", file=sys.stderr)
         return 2
     command = shlex.join(["driveworld", "experiment", args.name, "--budget", args.budget, "--seeds", str(args.seeds),
                           "--out", str(args.out),
                           *(["--pretrain-steps", str(args.pretrain_steps)] if args.pretrain_steps else []),
-                          *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else [])])
+                          *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else []),
+                          *(["--report-only"] if args.report_only else [])])
     paths = write_report(result, Path(args.out), command)
     print(f"[experiment] {args.name}: tables {paths['md']}, results {paths['json']}, plot {paths['png']}")
     print(paths["md"].read_text())
@@ -50,4 +52,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/experiment")
     p.add_argument("--pretrain-steps", type=int, default=None, help="override the budget's pre-training steps")
     p.add_argument("--finetune-steps", type=int, default=None, help="override the budget's fine-tuning steps")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the tables from the runs finished so far (counts seeds per cell)")
     p.set_defaults(func=cmd_experiment)

@@ -46,11 +46,18 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
 
 
-def cell(values: Sequence[float], scale: float = 1.0, digits: int = 3) -> str:
+def cell(values: Sequence[float], scale: float = 1.0, digits: int = 3, expected: int | None = None) -> str:
+    """"mean ± std", with "(n/expected)" appended when fewer seeds than ``expected`` have a value."""
     mean, std = mean_std(values)
     if math.isnan(mean):
         return "-"
-    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}"
+    count = f" ({len(values)}/{expected})" if expected is not None and len(values) < expected else ""
+    return f"{mean * scale:.{digits}f} ± {std * scale:.{digits}f}{count}"
+
+
+def row_cell(row: dict, key: str) -> str:
+    scale = _SCALE.get(key, 1)
+    return cell(seed_values(row, key), scale, _digits(scale), expected=len(row["finetune"]))
 
 
 def _digits(scale: float) -> int:
@@ -72,8 +79,7 @@ def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
 
 def summary_table(result: dict) -> str:
     header = ["Initialisation", "pre-training cost", *(_HEADER[k] for k, *_ in SUMMARY)]
-    lines = [[r["label"], _pretrain_cost(r), *(cell(seed_values(r, k), s, _digits(s)) for k, _, _, s in SUMMARY)]
-             for r in result["rows"]]
+    lines = [[r["label"], _pretrain_cost(r), *(row_cell(r, k) for k, *_ in SUMMARY)] for r in result["rows"]]
     return _table(header, lines)
 
 
@@ -88,8 +94,10 @@ def task_tables(result: dict) -> str:
         for r in result["rows"]:
             cells = []
             for key, _, fmt in columns:
-                mean, std = mean_std(seed_values(r, key))
-                cells.append("-" if math.isnan(mean) else f"{fmt(mean)} ± {fmt(std)}")
+                values = seed_values(r, key)
+                mean, std = mean_std(values)
+                count = f" ({len(values)}/{len(r['finetune'])})" if len(values) < len(r["finetune"]) else ""
+                cells.append("-" if math.isnan(mean) else f"{fmt(mean)} ± {fmt(std)}{count}")
             lines.append([r["label"], *cells])
         blocks.append(f"**{title}**\n\n" + _table(header, lines))
     return "\n\n".join(blocks)
@@ -98,14 +106,14 @@ def task_tables(result: dict) -> str:
 def ablation_table(result: dict) -> str:
     header = ["RSSM", "SSP", "DMB", "MLN", "Task Prompt", *(_HEADER[k] for k in ABLATION)]
     lines = [[*("✓" if f else "" for f in r["flags"]),
-              *(cell(seed_values(r, k), _SCALE[k], _digits(_SCALE[k])) for k in ABLATION)] for r in result["rows"]]
+              *(row_cell(r, k) for k in ABLATION)] for r in result["rows"]]
     return _table(header, lines)
 
 
 def scale_table(result: dict) -> str:
     header = ["Pre-train", "Fine-tune", *(_HEADER[k] for k in SCALE)]
     lines = [[f"{r['pretrain_fraction']:.0%}", f"{r['finetune_fraction']:.0%}",
-              *(cell(seed_values(r, k), _SCALE[k], _digits(_SCALE[k])) for k in SCALE)] for r in result["rows"]]
+              *(row_cell(r, k) for k in SCALE)] for r in result["rows"]]
     return _table(header, lines)
 
 

@@ -51,7 +51,7 @@ def world_args(budget: Budget, which: str, root: Path) -> list[str]:
     return args
 
 
-def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say) -> Path:
+def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say, generate: bool = True) -> Path:
     """The index of the ``which`` ("pretrain" / "finetune") world, generated unless a complete one with the
     same generation arguments is there."""
     from driveworld.cli import main as cli_main
@@ -64,6 +64,8 @@ def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say) -> Path
             return root / "index.npz"
         raise ConfigError(f"{root} holds a world generated with other arguments ({stamp}); the experiment would "
                           f"need `driveworld {' '.join(args)}`: use another --out")
+    if not generate:
+        raise ConfigError(f"{root} holds no complete world yet: run the experiment without --report-only first")
     say(f"[experiment] generating the {which} world: driveworld {' '.join(args)}")
     start = time.monotonic()
     prepare = ["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", "occ3d", "--out",
@@ -119,11 +121,16 @@ def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     return result
 
 
-def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say: Say = _say) -> Path:
+def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say: Say = _say,
+                    train: bool = True) -> Path:
+    """The run directory of pre-training ``p``, trained (or resumed) to the end unless it is complete;
+    ``train=False``: only the path (``--report-only``; the run may be missing or in progress elsewhere)."""
     from driveworld.finetune import keep_fraction
     from driveworld.pretrain import default_dataset_factory, run_pretrain
 
     run = out / "pretrain" / pretrain_dir_name(p, budget)
+    if not train:
+        return run
     cfg = pretrain_config(p, budget, index)
     resume = _prepare_run_dir(run, cfg)
     if resume is None:
@@ -141,10 +148,13 @@ def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say:
 
 
 def ensure_finetune(row: Row, budget: Budget, index: Path, init: Path | None, seed: int, out: Path,
-                    say: Say = _say) -> Path:
+                    say: Say = _say, train: bool = True) -> Path:
+    """As ``ensure_pretrain``, for one fine-tuning run of ``row``."""
     from driveworld.finetune import run_finetune
 
     run = out / "finetune" / finetune_dir_name(row, budget, seed)
+    if not train:
+        return run
     cfg = finetune_config(row, budget, index, "scratch" if init is None else str(init), seed)
     resume = _prepare_run_dir(run, cfg)
     if resume is None:
@@ -178,33 +188,38 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | Path, say: Say = _say) -> dict:
+def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | Path, say: Say = _say,
+                   report_only: bool = False) -> dict:
     """Run (or complete) experiment ``name`` and return its results: per row, the pre-training run's cost and
-    occupancy scores and every seed's fine-tuning metrics."""
+    occupancy scores and every seed's fine-tuning metrics. ``report_only``: run nothing, collect what has
+    finished (a run still going, or not started, contributes no values; the tables count the seeds)."""
+    train = not report_only
     if name not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")
     if not seeds:
         raise ConfigError("--seeds must be >= 1")
     out = Path(out)
     rows = EXPERIMENTS[name]
-    pre_index = ensure_world(budget, "pretrain", out, say)
-    ft_index = ensure_world(budget, "finetune", out, say)
+    pre_index = ensure_world(budget, "pretrain", out, say, generate=train)
+    ft_index = ensure_world(budget, "finetune", out, say, generate=train)
     pre_runs: dict[str, Path] = {}
     for row in rows:
         p = row.pretraining
         if p is not None and p.name not in pre_runs:
-            pre_runs[p.name] = ensure_pretrain(p, budget, pre_index, out, say)
+            pre_runs[p.name] = ensure_pretrain(p, budget, pre_index, out, say, train)
     results = []
     for row in rows:
         init = None if row.pretraining is None else pre_runs[row.pretraining.name]
-        runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say) for seed in seeds]
+        runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say, train) for seed in seeds]
         entry: dict = {"name": row.name, "label": row.label, "flags": list(row.flags),
                  "pretrain_fraction": 0.0 if row.pretraining is None else row.pretraining.fraction,
                  "finetune_fraction": row.finetune_fraction, "seeds": list(seeds),
                  "finetune": [{"seed": s, "run": str(r), **_read(r / "eval.json")}
                               for s, r in zip(seeds, runs, strict=True)]}
         if init is not None:
-            entry["pretrain"] = {"run": str(init), **_read(init / "cost.json"), "eval": _read(init / "eval.json")}
+            done = (init / "eval.json").is_file()  # cost.json of an unfinished run holds only earlier segments
+            entry["pretrain"] = {"run": str(init), **(_read(init / "cost.json") if done else {}),
+                                 "eval": _read(init / "eval.json")}
         results.append(entry)
     baselines = ensure_baselines(budget, pre_index, say) if pre_runs else {}
     return {"experiment": name, "budget": budget.__dict__, "sizes": data_sizes(budget, pre_index, ft_index),
