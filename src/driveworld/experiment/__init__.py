@@ -20,18 +20,22 @@ import sys
 from pathlib import Path
 
 from driveworld.config import ConfigError
+from driveworld.data import DataError
 from driveworld.experiment.plan import BUDGETS, EXPERIMENTS, resolve_budget
 from driveworld.experiment.report import write_report
-from driveworld.experiment.runner import run_experiment
+from driveworld.experiment.runner import ExperimentInterrupted, run_experiment
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     try:
         budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps)
         result = run_experiment(args.name, budget, list(range(args.seeds)), args.out, report_only=args.report_only)
-    except ConfigError as err:
+    except (ConfigError, DataError, FileExistsError) as err:
         print(f"driveworld experiment: error: {err}", file=sys.stderr)
         return 2
+    except ExperimentInterrupted as err:  # a graceful stop, as `driveworld pretrain` on SIGTERM: exit 0
+        print(f"[experiment] interrupted: {err}", flush=True)
+        return 0
     command = shlex.join(["driveworld", "experiment", args.name, "--budget", args.budget, "--seeds", str(args.seeds),
                           "--out", str(args.out),
                           *(["--pretrain-steps", str(args.pretrain_steps)] if args.pretrain_steps else []),

@@ -38,6 +38,10 @@ log = logging.getLogger(__name__)
 Say = Callable[[str], None]
 
 
+class ExperimentInterrupted(RuntimeError):
+    """A run stopped early (SIGTERM / SIGINT) after saving its checkpoint: the same command resumes it."""
+
+
 def _say(msg: str) -> None:
     print(msg, flush=True)
 
@@ -115,8 +119,8 @@ def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     start = time.monotonic()
     result = fn()
     if result["status"] != "completed":
-        raise RuntimeError(f"{run} stopped at step {result['step']} ({result['status']}); run the experiment "
-                           f"again to resume it")
+        raise ExperimentInterrupted(f"{run} stopped at step {result['step']} ({result['status']}); run the "
+                                    f"same command again to resume it")
     atomic_write_json(cost_path, {"wall_s": before + time.monotonic() - start, "steps": result["step"]})
     return result
 
