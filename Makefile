@@ -22,8 +22,9 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
 
+# The README gallery: world -> pre-training -> fine-tuning (scratch, DriveWorld init) -> evaluation -> docs/images.
 demo: $(STAMP)
-	$(BIN)/driveworld demo --out runs/demo
+	OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE $(BIN)/driveworld demo --out runs/demo
 
 bench: $(STAMP)
 	$(BIN)/driveworld bench-sim

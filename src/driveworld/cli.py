@@ -114,23 +114,27 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The README demo: world -> index -> pre-training -> fine-tuning (scratch and DriveWorld init) -> evaluation
-    -> gallery, at a size that finishes in minutes on 2 cores. Every step is an ordinary command."""
-    out, docs = Path(args.out), Path(args.docs)
+    """The README demo: world -> index -> pre-training -> fine-tuning (scratch and DriveWorld init, each scored on
+    the val scenes at its end) -> gallery (occupancy, cameras and BEV with the DriveWorld-init run's detections,
+    prompt features, curves), at a size that finishes in minutes on 2 cores. Every step is an ordinary command."""
+    out, gallery = Path(args.out), Path(args.docs) / "images" / "gallery"
     world, index = out / "world", out / "world" / "index.npz"
     steps = [
         ["sim", "--preset", "tiny", "--scenes", str(args.scenes), "--seed", str(args.seed), "--out", str(world),
-         "--overwrite", "--preview", str(docs / "images" / "sim_preview.png")],
+         "--overwrite", "--preview", str(gallery / "sim_preview.png")],
         ["prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--occ", "occ3d", "--out", str(index)],
         ["pretrain", "--preset", "cpu", "--data", str(index), "--out", str(out / "pretrain"), "--steps",
          str(args.steps), "--seed", str(args.seed), "--set", "train.eval_every=0", "train.ckpt_every=1000000"],
         ["finetune", "--preset", "cpu", "--data", str(index), "--init", "scratch", "--out", str(out / "ft_scratch"),
-         "--steps", str(args.steps), "--seed", str(args.seed), "--set", "train.eval_every=0"],
+         "--steps", str(args.finetune_steps), "--seed", str(args.seed), "--set", "train.eval_every=0"],
         ["finetune", "--preset", "cpu", "--data", str(index), "--init", str(out / "pretrain"), "--out",
-         str(out / "ft_driveworld"), "--steps", str(args.steps), "--seed", str(args.seed), "--set",
+         str(out / "ft_driveworld"), "--steps", str(args.finetune_steps), "--seed", str(args.seed), "--set",
          "train.eval_every=0"],
-        ["visualize", str(out / "pretrain"), "--out", str(docs / "images" / "gallery")],
+        # A detector fine-tuned this briefly scores below visualize's default 0.3: show its 10 best boxes instead.
+        ["visualize", str(out / "pretrain"), "--detections", str(out / "ft_driveworld"), "--score-threshold", "0.1",
+         "--top-k", "10", "--out", str(gallery)],
     ]
+    t0 = time.perf_counter()
     for k, argv in enumerate(steps, 1):
         print(f"[demo {k}/{len(steps)}] driveworld {' '.join(argv)}", flush=True)
         if argv[0] in ("pretrain", "finetune"):  # the demo owns its run directories: start them afresh
@@ -138,8 +142,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         code = main(argv)
         if code != 0:
             return code
-    print(f"demo finished: world {world}, runs under {out}, gallery {docs / 'images' / 'gallery'}; "
-          f"metrics in {out / 'ft_scratch' / 'eval.md'} and {out / 'ft_driveworld' / 'eval.md'}")
+    print(f"demo finished in {(time.perf_counter() - t0) / 60:.1f} min\n"
+          f"  world:        {world} (index {index})\n"
+          f"  pre-training: {out / 'pretrain'} (eval.json, metrics.jsonl, checkpoints/)\n"
+          f"  fine-tuning:  {out / 'ft_scratch'} and {out / 'ft_driveworld'}; metrics in their eval.md\n"
+          f"  gallery:      {gallery}: {', '.join(sorted(p.name for p in gallery.iterdir()))}")
     return 0
 
 
@@ -175,13 +182,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_sim)
 
-    d = sub.add_parser("demo", help="the README demo: generate a small world and write a preview",
-                       description="example: driveworld demo --out runs/demo")
+    d = sub.add_parser("demo", help="the README demo: world, pre-training, fine-tuning, evaluation, gallery",
+                       description="Generate a small world, pre-train briefly, fine-tune from scratch and from the "
+                                   "pre-trained encoder, evaluate both and write the README gallery "
+                                   "(DOCS/images/gallery).\n\nexample: driveworld demo --out runs/demo",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     d.add_argument("--out", default="runs/demo")
-    d.add_argument("--docs", default="docs")
+    d.add_argument("--docs", default="docs", help="the gallery goes to DOCS/images/gallery")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--scenes", type=int, default=4)
-    d.add_argument("--steps", type=int, default=60, help="pre-training and fine-tuning steps")
+    # Sized so that `make demo` on a fresh clone (install included) ends within 20 minutes on 2 cores that
+    # another job shares; README "Demo and gallery" has the measured time.
+    d.add_argument("--steps", type=int, default=40, help="pre-training steps")
+    d.add_argument("--finetune-steps", type=int, default=30, help="steps of each fine-tuning run")
     d.set_defaults(func=cmd_demo)
 
     from driveworld import experiment, finetune, pretrain, visualize

@@ -61,3 +61,8 @@ def test_atomic_write_keeps_the_old_file_when_saving_fails(tmp_path) -> None:
         atomic_write(target, broken)
     assert target.read_bytes() == before
     assert list(tmp_path.iterdir()) == [target]
+
+
+def test_written_images_are_readable_by_everyone(tmp_path) -> None:
+    target = save_png(np.zeros((4, 4, 3), np.uint8), tmp_path / "a.png")
+    assert target.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600: the gallery is committed and served

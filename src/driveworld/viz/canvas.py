@@ -88,6 +88,7 @@ def atomic_write(path: Path | str, save: Callable[[BinaryIO], None]) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             save(f)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; images are meant to be read by others (docs, web servers)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
