@@ -118,10 +118,11 @@ def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     before = json.loads(cost_path.read_text())["wall_s"] if cost_path.is_file() else 0.0
     start = time.monotonic()
     result = fn()
+    # written for an interrupted segment too, so that a resumed run's cost counts every segment
+    atomic_write_json(cost_path, {"wall_s": before + time.monotonic() - start, "steps": result["step"]})
     if result["status"] != "completed":
         raise ExperimentInterrupted(f"{run} stopped at step {result['step']} ({result['status']}); run the "
                                     f"same command again to resume it")
-    atomic_write_json(cost_path, {"wall_s": before + time.monotonic() - start, "steps": result["step"]})
     return result
 
 
