@@ -2,22 +2,9 @@ import math
 
 import torch
 
-from driveworld.bench.compare import (
-    compare_rssm,
-    naive_bev_pool,
-    pixel_index,
-    prototype_bev_pool,
-)
-from driveworld.bench.step import chunked_sca_layer, nuscenes_rig
-from driveworld.models.view_transform import (
-    BEVGrid,
-    SpatialCrossAttention,
-    bev_pool,
-    frustum_points,
-    pool_geometry,
-    project_references,
-    scale_intrinsics,
-)
+from driveworld.bench.compare import autograd_bev_pool, compare_rssm, compare_sca, naive_bev_pool
+from driveworld.bench.step import nuscenes_rig
+from driveworld.models.view_transform import BEVGrid, bev_pool, frustum_points, pool_geometry, scale_intrinsics
 
 GRID = BEVGrid(nx=40, ny=32)
 
@@ -44,23 +31,23 @@ def test_naive_reference_equals_the_fast_paths_with_gradients():
     depth, context, k, e, depths, geometry, shape = _inputs()
     assert 0 < geometry.ranks.numel() < depth.numel()  # some points fall outside the grid
     naive = naive_bev_pool(depth, context, k, e, depths, GRID)
+    before = autograd_bev_pool(depth, context, geometry, GRID)
     fast = bev_pool(depth, context, geometry, GRID)
-    proto = prototype_bev_pool(depth, context, geometry, pixel_index(geometry, shape), GRID)
     assert naive.abs().sum() > 0
+    torch.testing.assert_close(before, naive)
     torch.testing.assert_close(fast, naive)
-    torch.testing.assert_close(proto, naive)
     reference = _grads(naive, depth, context)
-    for out in (fast, proto):
+    for out in (before, fast):
         for got, want in zip(_grads(out, depth, context), reference, strict=True):
             torch.testing.assert_close(got, want)
 
 
-def test_prototype_keeps_bf16_inputs_and_outputs():
-    depth, context, _, _, _, geometry, shape = _inputs(torch.bfloat16)
-    proto = prototype_bev_pool(depth, context, geometry, pixel_index(geometry, shape), GRID)
-    assert proto.dtype == torch.bfloat16
-    torch.testing.assert_close(proto, bev_pool(depth, context, geometry, GRID))
-    grads = _grads(proto, depth, context)
+def test_model_pool_keeps_bf16_inputs_and_outputs():
+    depth, context, _, _, _, geometry, _ = _inputs(torch.bfloat16)
+    fast = bev_pool(depth, context, geometry, GRID)
+    assert fast.dtype == torch.bfloat16
+    torch.testing.assert_close(fast, autograd_bev_pool(depth, context, geometry, GRID), rtol=0, atol=0)
+    grads = _grads(fast, depth, context)
     assert [g.dtype for g in grads] == [torch.bfloat16, torch.bfloat16]
 
 
@@ -74,20 +61,13 @@ def test_compare_rssm_runs_at_tiny_sizes():
     assert result["mssm"]["params_m"] > result["mssm_no_dmb_mln"]["params_m"]
 
 
-def test_chunked_sca_layer_equals_the_model_layer():
-    grid = BEVGrid(nx=6, ny=5)
-    sca = SpatialCrossAttention(8, grid, num_heights=2, num_points=3)
-    layer = sca.layers[0]
-    torch.nn.init.normal_(layer.offsets.weight, std=0.1)
-    torch.nn.init.normal_(layer.weights.weight, std=0.1)
-    intrinsics, cam2ego = nuscenes_rig(3, (64, 176))
-    ref, visible = project_references(sca.references, scale_intrinsics(intrinsics, 16)[None], cam2ego[None],
-                                      (4, 11))
-    value = torch.randn(1, 3, 8, 4, 11, requires_grad=True)
-    query = sca.queries.weight[None]
-    whole = layer(query, value, ref, visible)
-    chunked = chunked_sca_layer(layer, query, value, ref, visible, chunk=2)
-    torch.testing.assert_close(chunked, whole)
-    for got, want in zip(_grads(chunked, value, layer.offsets.weight), _grads(whole, value, layer.offsets.weight),
-                         strict=True):
-        torch.testing.assert_close(got, want)
+def test_compare_sca_paths_agree_at_tiny_sizes():
+    result = compare_sca(torch.device("cpu"), bev=6, channels=8, frames=2, feature_hw=(4, 11), heights=2, points=2,
+                         repeats=1)
+    assert result["setting"]["frames"] == 2 and result["max_abs_diff"] < 1e-5
+    assert result["sampling_tensor_gb"] == 2 * 6 * 8 * 36 * 4 * 4 / 1e9
+    for path in ("whole", "chunked"):
+        assert result[path]["fwd_bwd_s"] > 0 and math.isfinite(result[path]["peak_gb"])
+    only = compare_sca(torch.device("cpu"), bev=6, channels=8, feature_hw=(4, 11), heights=2, points=2, repeats=1,
+                       paths=("chunked",))
+    assert "whole" not in only and "max_abs_diff" not in only

@@ -23,7 +23,7 @@ def _bench(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str, str]:
 
 
 def test_bench_json_has_the_contract_keys_with_finite_values(capsys):
-    code, out, _ = _bench(capsys, "--preset", "debug", "--dtype", "fp32", "--steps", "2", "--warmup", "1",
+    code, out, _ = _bench(capsys, "--preset", "debug", "--dtype", "both", "--steps", "2", "--warmup", "1",
                           "--no-data", "--json")
     assert code == 0
     report = json.loads(out)
@@ -60,16 +60,70 @@ def test_checkpointing_changes_memory_not_the_math(view_transform):
     cfg = preset("debug")
     cfg = dataclasses.replace(cfg, encoder=dataclasses.replace(cfg.encoder, view_transform=view_transform))
     plain, ckpt = make_step(cfg, 1, CPU, "fp32"), make_step(cfg, 1, CPU, "fp32")
-    assert enable_checkpointing(ckpt.model)
+    changed = enable_checkpointing(ckpt.model)
+    assert "encoder.backbone.layer1.0" in changed and changed[-1] == "encoder.view_transform"
+    assert ckpt.model.encoder.checkpointing() and not plain.model.encoder.checkpointing()
+    seen = []
+    ckpt.model.encoder.view_transform.register_forward_pre_hook(
+        lambda module, args, kwargs: seen.append(kwargs.get("checkpointing")), with_kwargs=True)
     for step in (plain, ckpt):
         torch.manual_seed(1)
         loss, _ = step.model(step.batch)
         loss.backward()
         step.loss = loss.detach()
+    assert seen and all(seen)  # the view transform ran checkpointed
     torch.testing.assert_close(ckpt.loss, plain.loss)
-    backbone = dict(ckpt.model.encoder.backbone.named_parameters())
-    grad = plain.model.encoder.backbone.layer1[0].conv1.weight.grad
-    torch.testing.assert_close(backbone["layer1.0.module.conv1.weight"].grad, grad)
-    view = dict(ckpt.model.encoder.view_transform.named_parameters())
-    for name, p in plain.model.encoder.view_transform.named_parameters():
-        torch.testing.assert_close(view[name.replace("depth_net.", "depth_net.module.")].grad, p.grad)
+    for part in ("backbone", "view_transform"):  # state-dict names do not change
+        ours = dict(getattr(ckpt.model.encoder, part).named_parameters())
+        for name, p in getattr(plain.model.encoder, part).named_parameters():
+            torch.testing.assert_close(ours[name].grad, p.grad, msg=f"{part}.{name}")
+
+
+def test_loader_bench_uses_the_window_of_the_preset(monkeypatch, tmp_path):
+    """``driveworld bench``'s loader rate is measured on clips of the preset's T + L frames."""
+    import driveworld.data.bench as data_bench
+    from driveworld.bench.cli import data_throughput
+
+    seen = {}
+
+    def fake_bench_loader(index, **kwargs):
+        seen.update(kwargs)
+        return [{"workers": 0, "clips_per_s": 1.0}]
+
+    monkeypatch.setattr(data_bench, "bench_loader", fake_bench_loader)
+    cfg = dataclasses.replace(preset("cpu"), observe_steps=3, imagine_steps=2)
+    out = data_throughput(cfg, 1, str(tmp_path / "index.npz"), 0)
+    assert (seen["T"], seen["L"]) == (3, 2) and out["loader_clips_per_s"] == 1.0
+
+
+def test_bench_loader_builds_clips_of_t_plus_l(monkeypatch, capsys):
+    import driveworld.data.bench as data_bench
+
+    made = {}
+
+    class FakeIndex:
+        meta = {"maps": {"town": None}}
+
+    class FakeDataset:
+        def __init__(self, index, **kwargs):
+            made.update(kwargs)
+
+    monkeypatch.setattr(data_bench.ClipIndex, "load", staticmethod(lambda path: FakeIndex()))
+    monkeypatch.setattr(data_bench, "ClipDataset", FakeDataset)
+    monkeypatch.setattr(data_bench, "make_loader", lambda dataset, **kw: [{"scene": ["a"]}] * 3)
+    rows = data_bench.bench_loader("index.npz", workers=(0,), batches=2, T=2, L=3)
+    assert (made["T"], made["L"]) == (2, 3) and made["map_size"] is None
+    assert rows[0]["T"] == 2 and rows[0]["L"] == 3 and rows[0]["clips"] == 2
+    assert "T = 2, L = 3" in capsys.readouterr().out
+    parser = argparse.ArgumentParser(prog="driveworld")
+    data_bench.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["bench-data", "--index", "x.npz", "-T", "0"])
+    assert args.func(args) == 2 and "-T >= 1" in capsys.readouterr().err
+
+
+def test_pool_ab_times_steps_with_both_poolings(capsys):
+    code, out, _ = _bench(capsys, "--preset", "debug", "--dtype", "fp32", "--steps", "1", "--warmup", "0",
+                          "--no-data", "--no-breakdown", "--pool-ab", "--json")
+    assert code == 0
+    ab = json.loads(out)["runs"]["fp32"]["pool_ab"]
+    assert ab["before_step_s"] > 0 and ab["model_step_s"] > 0 and ab["repeats"] == 1

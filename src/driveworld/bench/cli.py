@@ -2,9 +2,11 @@
 
     driveworld bench --preset cpu --json                       # fp32 and bf16: step_s, clips/s, MFU, memory
     driveworld bench --preset cpu --compile                    # + torch.compile
+    driveworld bench --preset cpu --pool-ab                    # + steps with the BEV pooling before / after
     driveworld bench --preset paper --image-size 112x200 --bev 50 --dtype fp32 --steps 1 --checkpointing
     driveworld bench --compare-lss --compare-rssm              # peers' settings only, no training step
     driveworld bench --compare-sca                             # BEVFormer-style layer memory, whole vs chunked
+    driveworld bench --compare-sca --sca-frames 4 --sca-bev 200 --sca-paths chunked --sca-repeats 1  # paper layer
 
 ``--json`` prints one JSON object; the contract keys ``mfu``, ``step_s``, ``clips_per_s`` and ``peak_mem_gb``
 belong to the primary precision (bf16 when both run). Comparison flags print only the comparisons.
@@ -25,7 +27,7 @@ import torch
 
 from driveworld.models.build import PRESETS, WorldModelConfig, preset
 
-from .compare import bench_pooling, compare_lss, compare_rssm, compare_sca
+from .compare import bench_pooling, compare_lss, compare_rssm, compare_sca, pooling_step_ab
 from .peak import DTYPES, default_device, machine, measure_peaks
 from .step import Step, bench_step, pooling_inputs
 
@@ -96,12 +98,24 @@ def data_throughput(cfg: WorldModelConfig, batch_size: int, index: str | None, s
                 root = export_nuscenes(scenes, Path(tmp) / "world")
                 index = str(build_index(root, "v1.0-trainval", "occ3d", Path(tmp) / "index.npz"))
             rows = bench_loader(Path(index), batch_size=batch_size, image_size=cfg.image_size,
-                                occ_size=cfg.occ_size, map_size=None, seed=seed, quiet=True)
+                                occ_size=cfg.occ_size, map_size=None, T=cfg.observe_steps, L=cfg.imagine_steps,
+                                seed=seed, quiet=True)
         except DataError as err:
             raise BenchError(f"loader benchmark: {err}") from None
     out["loader"] = rows
     out["loader_clips_per_s"] = max(r["clips_per_s"] for r in rows)
     return out
+
+
+def _compare_options(name: str, args: argparse.Namespace) -> dict[str, object]:
+    """Keyword arguments of one ``--compare-*`` run (only ``--compare-sca`` has any)."""
+    if name != "compare_sca":
+        return {}
+    paths = tuple(args.sca_paths.split(","))
+    if set(paths) - {"whole", "chunked"} or args.sca_bev < 2 or args.sca_frames < 1 or args.sca_repeats < 1:
+        raise BenchError("--sca-paths takes whole and/or chunked (comma-separated), --sca-bev >= 2, "
+                         "--sca-frames and --sca-repeats >= 1")
+    return {"bev": args.sca_bev, "frames": args.sca_frames, "paths": paths, "repeats": args.sca_repeats}
 
 
 def _run_dtype(cfg: WorldModelConfig, args: argparse.Namespace, device: torch.device, dtype: str,
@@ -137,7 +151,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         report: dict[str, object] = {"machine": machine()}
         for name, compare in compares.items():
             if getattr(args, name):
-                report[name] = compare(device)
+                report[name] = compare(device, **_compare_options(name, args))
         report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
         return report
     cfg = resolve_config(args)
@@ -154,6 +168,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     runs = {}
     for dtype in dtypes:
         runs[dtype], step = _run_dtype(cfg, args, device, dtype, peaks)
+        if args.pool_ab and cfg.encoder.view_transform == "lss":
+            runs[dtype]["pool_ab"] = pooling_step_ab(step, args.steps)
         if dtype == primary:
             pool_inputs = pooling_inputs(step)
         del step  # before the next model is built, so its peak memory does not include this one
@@ -168,7 +184,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     if pool_inputs is not None:
         pool = bench_pooling(pool_inputs, device)
         pool["model_share_of_step"] = pool["model_s"] / main["step_s"]
-        pool["prototype_share_of_step"] = pool["prototype_s"] / main["step_s"]
+        pool["autograd_share_of_step"] = pool["autograd_s"] / main["step_s"]
         report["bev_pool"] = pool
     if args.compile:
         compiled, _ = _run_dtype(cfg, args, device, primary, peaks, variant="compile")
@@ -260,6 +276,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bev", type=int, default=None, help="override the BEV and occupancy grid to N x N cells")
     p.add_argument("--compile", action="store_true", help="also torch.compile the model (reports failures)")
     p.add_argument("--checkpointing", action="store_true", help="also measure with activation checkpointing")
+    p.add_argument("--pool-ab", action="store_true",
+                   help="also time whole steps alternating the LSS pooling with the one it replaced (issue #9)")
     p.add_argument("--no-breakdown", action="store_true", help="skip the instrumented per-module step")
     p.add_argument("--no-data", action="store_true", help="skip the world and loader throughput")
     p.add_argument("--data", default=None, help="an index from `driveworld prepare` for the loader throughput")
@@ -267,6 +285,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--compare-rssm", action="store_true", help="only: our MSSM against an RSSM at MILE's sizes")
     p.add_argument("--compare-sca", action="store_true",
                    help="only: memory of a paper BEVFormer-style layer, whole vs sampled per camera")
+    p.add_argument("--sca-bev", type=int, default=100, help="--compare-sca: BEV queries per side")
+    p.add_argument("--sca-frames", type=int, default=1, help="--compare-sca: frames of six cameras (paper T = 4)")
+    p.add_argument("--sca-paths", default="whole,chunked", help="--compare-sca: whole and/or chunked")
+    p.add_argument("--sca-repeats", type=int, default=2, help="--compare-sca: timed calls per path (median)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -1,16 +1,18 @@
 """Fast paths against their references, and our modules against published peers at the peers' settings.
 
-* BEV pooling: the model's path (frustum -> pillar indices precomputed while the rig repeats, one gather and
-  one ``index_add``) against ``naive_bev_pool`` (geometry recomputed every call, the full depth x context outer
-  product of every frustum point scattered, out-of-grid points into a dump row), and ``prototype_bev_pool``, a
-  proposed model change: the same forward with an explicit backward (see ``_FixedGeometryPool``).
-* ``compare_sca``: memory of a BEVFormer-style layer whole and as ``step.chunked_sca_layer`` (a proposed change).
+* BEV pooling: the model's path (``view_transform.bev_pool``: frustum -> point, pixel and pillar indices
+  precomputed while the rig repeats, gathers + a segment sum, explicit backward, after BEVPoolv2) against
+  ``autograd_bev_pool`` (the model's path before issue #9: the same forward, differentiated by autograd) and
+  ``naive_bev_pool`` (geometry recomputed every call, the full depth x context outer product of every frustum
+  point scattered, out-of-grid points into a dump row).
+* ``compare_sca``: memory of a BEVFormer-style layer sampling all camera maps at once and one at a time.
 * ``compare_lss``: our encoder (neck + LSS view transform) at lift-splat-shoot's setting.
 * ``compare_rssm``: our MSSM at MILE's RSSM sizes against ``MinimalRSSM``, a reference written to those sizes.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import torch
@@ -20,6 +22,7 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from driveworld.losses import balanced_kl, gaussian_kl
+from driveworld.models import view_transform
 from driveworld.models.build import EncoderConfig, build_encoder
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.mssm import MSSM, Gaussian
@@ -35,8 +38,8 @@ from driveworld.models.view_transform import (
     scale_intrinsics,
 )
 
-from .peak import DTYPES, PeakMemory, median, time_calls, time_interleaved
-from .step import autocast, chunked_sca_layer, nuscenes_rig
+from .peak import DTYPES, PeakMemory, median, synchronize, time_interleaved
+from .step import Step, autocast, nuscenes_rig
 
 
 def naive_bev_pool(depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
@@ -61,63 +64,35 @@ def naive_bev_pool(depth: torch.Tensor, context: torch.Tensor, intrinsics: torch
     return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
 
 
-class _FixedGeometryPool(torch.autograd.Function):
-    """pillars[r] = sum over points p of pillar r of depth[point[p]] * feat[pixel[p]], float32.
-
-    Autograd's backward of the model's two gathers is ``index_put_`` with accumulation, which runs serially on
-    CPU; here both gradients are one gather and one ``index_add_`` each (BEVPoolv2's idea without a kernel).
-    """
-
-    @staticmethod
-    def forward(ctx, depth: torch.Tensor, feat: torch.Tensor, point: torch.Tensor, pixel: torch.Tensor,
-                ranks: torch.Tensor, num_pillars: int) -> torch.Tensor:
-        ctx.save_for_backward(depth, feat, point, pixel, ranks)
-        src = feat.index_select(0, pixel).float() * depth.index_select(0, point).float()[:, None]
-        return src.new_zeros(num_pillars, feat.shape[1]).index_add_(0, ranks, src)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        depth, feat, point, pixel, ranks = ctx.saved_tensors
-        per_point = grad.index_select(0, ranks)
-        d = depth.index_select(0, point).float()
-        grad_depth = grad.new_zeros(depth.shape).index_add_(
-            0, point, (per_point * feat.index_select(0, pixel).float()).sum(1))
-        grad_feat = grad.new_zeros(feat.shape).index_add_(0, pixel, per_point * d[:, None])
-        return grad_depth.to(depth.dtype), grad_feat.to(feat.dtype), None, None, None, None
-
-
-def pixel_index(geometry: PoolGeometry, shape: tuple[int, ...]) -> torch.Tensor:
-    """Flat (b, n, v, u) pixel of every pooled point: in the proposed model change it is part of the cached
-    geometry instead of being recomputed per call."""
-    b, n, d, _, h, w = shape
+def autograd_bev_pool(depth: torch.Tensor, context: torch.Tensor, geometry: PoolGeometry,
+                      grid: BEVGrid) -> torch.Tensor:
+    """The model's pooling before issue #9: (B, N, D, h, w), (B, N, C, h, w) -> (B, C, Y, X), the same gathers
+    and ``index_add_`` as ``bev_pool`` but the pixel index derived per call and the backward left to autograd
+    (whose gather backward is a serial ``index_put_`` with accumulation on CPU)."""
+    b, n, d, h, w = depth.shape
+    c = context.shape[2]
     p = geometry.point_index
-    return torch.div(p, d * h * w, rounding_mode="floor") * (h * w) + p % (h * w)
-
-
-def prototype_bev_pool(depth: torch.Tensor, context: torch.Tensor, geometry: PoolGeometry, pixel: torch.Tensor,
-                       grid: BEVGrid) -> torch.Tensor:
-    """``bev_pool``'s contract with ``_FixedGeometryPool``: (B, N, D, h, w), (B, N, C, h, w) -> (B, C, Y, X)."""
-    b, c = depth.shape[0], context.shape[2]
-    feat = context.permute(0, 1, 3, 4, 2).reshape(-1, c)
-    bev = _FixedGeometryPool.apply(depth.reshape(-1), feat, geometry.point_index, pixel, geometry.ranks,
-                                   b * grid.ny * grid.nx)
+    pixel = torch.div(p, d * h * w, rounding_mode="floor") * (h * w) + p % (h * w)
+    ctx = context.permute(0, 1, 3, 4, 2).reshape(-1, c)
+    src = depth.reshape(-1)[p, None].float() * ctx[pixel].float()
+    bev = src.new_zeros(b * grid.ny * grid.nx, c).index_add_(0, geometry.ranks, src)
     return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
 
 
 def bench_pooling(inputs: dict, device: torch.device, repeats: int = 10) -> dict[str, float]:
     """Forward + backward seconds of the three poolings on the captured shapes and geometry of a training step
-    (random depth and context), and the largest output deviation from the naive reference."""
+    (random depth and context), and the largest output deviation from the naive reference. ``autograd`` is the
+    model's path before issue #9, ``model`` the one it uses now."""
     b, n, d, c, h, w = inputs["shape"]
     g = torch.Generator().manual_seed(0)
     depth = torch.rand(b, n, d, h, w, generator=g).softmax(2).to(device, inputs["dtype"]).requires_grad_()
     context = torch.randn(b, n, c, h, w, generator=g).to(device, inputs["dtype"]).requires_grad_()
     geometry, grid = inputs["geometry"], inputs["grid"]
-    pixel = pixel_index(geometry, inputs["shape"])
     runs: dict[str, Callable[[], torch.Tensor]] = {
         "naive": lambda: naive_bev_pool(depth, context, inputs["intrinsics"], inputs["cam2ego"],
                                         inputs["depths"], grid),
+        "autograd": lambda: autograd_bev_pool(depth, context, geometry, grid),
         "model": lambda: bev_pool(depth, context, geometry, grid),
-        "prototype": lambda: prototype_bev_pool(depth, context, geometry, pixel, grid),
     }
     reference = runs["naive"]().float()  # every path rounds to the input dtype last, so equal means equal
     out: dict[str, float] = {"points": float(b * n * d * h * w), "pooled_points": float(geometry.ranks.numel())}
@@ -133,47 +108,83 @@ def bench_pooling(inputs: dict, device: torch.device, repeats: int = 10) -> dict
         out[f"{name}_s"] = seconds[name]
         out[f"{name}_max_abs_diff"] = (run().float() - reference).abs().max().item()
     out["model_speedup_vs_naive"] = out["naive_s"] / out["model_s"]
-    out["prototype_speedup_vs_model"] = out["model_s"] / out["prototype_s"]
+    out["model_speedup_vs_autograd"] = out["autograd_s"] / out["model_s"]
     return out
 
 
+def pooling_step_ab(step: Step, repeats: int = 5, warmup: int = 1) -> dict[str, float]:
+    """Whole training steps of one LSS model, alternating the model's pooling ("model") with the one it replaced
+    (``autograd_bev_pool``, "before"), timed round-robin (``time_interleaved``) so the machine's load hits both
+    alike: the pooling's before/after at the level of the step. Median seconds of each and their ratio."""
+    if not isinstance(step.model.encoder.view_transform, LiftSplatShoot):
+        raise ValueError("pooling_step_ab needs an LSS view transform")
+
+    def with_pool(pool: Callable) -> Callable[[], None]:
+        def call() -> None:
+            saved, view_transform.bev_pool = view_transform.bev_pool, pool
+            try:
+                step()
+            finally:
+                view_transform.bev_pool = saved
+        return call
+
+    seconds = time_interleaved({"before": with_pool(autograd_bev_pool), "model": with_pool(bev_pool)},
+                               step.device, repeats, warmup)
+    return {"before_step_s": seconds["before"], "model_step_s": seconds["model"],
+            "step_speedup": seconds["before"] / seconds["model"], "repeats": repeats}
+
+
 # ------------------------------------------------------------------------------- BEVFormer-style sampling
-def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, cameras: int = 6,
-                feature_hw: tuple[int, int] = (56, 100), heights: int = 4, points: int = 8,
-                repeats: int = 2) -> dict[str, object]:
-    """Peak memory and seconds of forward + backward of one paper-preset SCA layer (one frame of six cameras,
-    1/16 of 900 x 1600) whole and chunked per camera, on the nuScenes rig."""
+def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, cameras: int = 6, frames: int = 1,
+                feature_hw: tuple[int, int] = (56, 100), heights: int = 4, points: int = 8, repeats: int = 2,
+                paths: tuple[str, ...] = ("whole", "chunked")) -> dict[str, object]:
+    """Peak memory and seconds of forward + backward of one paper-preset SCA layer (``frames`` x six cameras,
+    features at 1/16 of 900 x 1600, ``bev`` x ``bev`` queries, heights x points samples each) on the nuScenes
+    rig: "whole" samples the B * N maps at once, "chunked" one at a time under checkpointing (the model's
+    ``chunk=1``, what activation checkpointing uses). ``sampling_tensor_gb``: the size of the whole path's
+    (B * N, C, Q, K) float32 samples, which its weighted sum keeps for backward."""
+    unknown = set(paths) - {"whole", "chunked"}
+    if unknown or not paths:
+        raise ValueError(f"paths must be among 'whole', 'chunked', got {paths}")
     grid = BEVGrid(nx=bev, ny=bev)
     sca = SpatialCrossAttention(channels, grid, heights, points).to(device).train()
     layer = sca.layers[0]
     nn.init.normal_(layer.offsets.weight, std=0.01)  # non-trivial offsets and weights, so the paths can differ
     nn.init.normal_(layer.weights.weight, std=0.01)
     intrinsics, cam2ego = nuscenes_rig(cameras, (900, 1600))
-    k = scale_intrinsics(intrinsics, 16)[None].to(device)
-    ref, visible = project_references(sca.references, k, cam2ego[None].to(device), feature_hw)
+    k = scale_intrinsics(intrinsics, 16).expand(frames, -1, -1, -1).to(device)
+    ref, visible = project_references(sca.references, k, cam2ego.expand(frames, -1, -1, -1).to(device),
+                                      feature_hw)
     g = torch.Generator().manual_seed(0)
-    value = torch.randn(1, cameras, channels, *feature_hw, generator=g).to(device).requires_grad_()
-    query = sca.queries.weight[None]
-    runs = {"whole": lambda: layer(query, value, ref, visible),
-            "chunked": lambda: chunked_sca_layer(layer, query, value, ref, visible)}
+    value = torch.randn(frames, cameras, channels, *feature_hw, generator=g).to(device).requires_grad_()
+    query = sca.queries.weight[None].expand(frames, -1, -1)
+    chunks = {"whole": 0, "chunked": 1}
     memory = PeakMemory(device)
+    maps, queries = frames * cameras, bev * bev
     out: dict[str, object] = {"setting": {"bev": [bev, bev], "channels": channels, "cameras": cameras,
-                                          "feature_hw": list(feature_hw), "points": heights * points}}
+                                          "frames": frames, "feature_hw": list(feature_hw),
+                                          "points": heights * points},
+                              "sampling_tensor_gb": maps * channels * queries * heights * points * 4 / 1e9}
     results = {}
-    for name, run in runs.items():
-        def fwd_bwd(run: Callable[[], torch.Tensor] = run) -> torch.Tensor:
+    for name in paths:
+        def fwd_bwd(chunk: int = chunks[name]) -> torch.Tensor:
             layer.zero_grad(set_to_none=True)
             value.grad = None
-            result = run()
+            result = layer(query, value, ref, visible, chunk=chunk)
             result.square().mean().backward()
             return result.detach()
 
-        results[name] = fwd_bwd()
         memory.reset()
         base = memory.current_gb()
-        seconds = median(time_calls(fwd_bwd, device, repeats, warmup=0))
-        out[name] = {"fwd_bwd_s": seconds, "peak_gb": memory.peak_gb() - base}
-    out["max_abs_diff"] = (results["whole"] - results["chunked"]).abs().max().item()
+        seconds = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            results[name] = fwd_bwd()
+            synchronize(device)
+            seconds.append(time.perf_counter() - start)
+        out[name] = {"fwd_bwd_s": median(seconds), "peak_gb": memory.peak_gb() - base}
+    if len(paths) > 1:
+        out["max_abs_diff"] = (results["whole"] - results["chunked"]).abs().max().item()
     return out
 
 

@@ -10,7 +10,6 @@ on a separate, instrumented step because its hooks synchronise the device at eve
 from __future__ import annotations
 
 import contextlib
-import functools
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -18,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 from torch.utils.flop_counter import FlopCounterMode
+from torchvision.models.resnet import BasicBlock, Bottleneck
 
 from driveworld import keys
 from driveworld.classes import FREE
@@ -30,6 +28,7 @@ from driveworld.models.build import WorldModelConfig, build_world_model
 from driveworld.models.view_transform import LiftSplatShoot
 from driveworld.models.world_model import DriveWorld
 from driveworld.sim.rig import build_rig
+from driveworld.train.loop import checkpoint_backbone_blocks
 
 from .peak import PeakMemory, median, synchronize, time_calls
 
@@ -92,74 +91,14 @@ def autocast(device: torch.device, dtype: str) -> contextlib.AbstractContextMana
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bf16")
 
 
-class Checkpointed(nn.Module):
-    """Runs ``module`` under activation checkpointing while training: its inner activations are recomputed in
-    backward instead of stored. BatchNorm inside updates its running stats twice per step (forward and
-    recompute), which changes their momentum but nothing a benchmark measures."""
-
-    def __init__(self, module: nn.Module) -> None:
-        super().__init__()
-        self.module = module
-
-    def forward(self, *args: torch.Tensor) -> torch.Tensor:
-        if self.training and torch.is_grad_enabled():
-            return checkpoint(self.module, *args, use_reentrant=False)
-        return self.module(*args)
-
-
-def _sample_and_weigh(value: torch.Tensor, grid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """(M, C, h, w) maps, (M, Q, K, 2) sampling grid, (M, Q, K) weights -> (M, C, Q) weighted sums."""
-    return torch.einsum("mcqk,mqk->mcq", F.grid_sample(value, grid, align_corners=False), weight)
-
-
-def chunked_sca_layer(layer: nn.Module, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
-                      visible: torch.Tensor, chunk: int = 1) -> torch.Tensor:
-    """A ``SpatialCrossAttention`` layer's forward, sampling ``chunk`` feature maps at a time, each under
-    activation checkpointing: the (B * N, C, Q, K) samples never exist at once (31 GB at the paper setting: 24
-    maps of 256 channels, 40 000 queries, 32 points), only one chunk's, in forward and again in backward. Same
-    arguments and result as the layer; the proposed model change is these lines in place of its
-    ``grid_sample`` + ``einsum``."""
-    b, q, c = query.shape
-    n, h, w = value.shape[1], value.shape[3], value.shape[4]
-    k = layer.num_heights * layer.num_points
-    offsets = layer.offsets(query).view(b, 1, q, layer.num_heights, layer.num_points, 2)
-    attn = layer.weights(query).view(b, 1, q, k).softmax(dim=-1)
-    loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
-    grid = (loc + 0.5) / loc.new_tensor([w, h]) * 2 - 1
-    mask = visible[..., None].expand(b, n, q, layer.num_heights, layer.num_points).reshape(b, n, q, k)
-    weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
-    maps = value.flatten(0, 1)
-    per_camera = torch.cat([checkpoint(_sample_and_weigh, maps[i:i + chunk], grid[i:i + chunk],
-                                       weight[i:i + chunk], use_reentrant=False)
-                            for i in range(0, b * n, chunk)]).view(b, n, c, q)
-    cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)
-    agg = per_camera.sum(dim=1) / cameras[:, None]
-    query = layer.norm1(query + layer.proj(agg.transpose(1, 2)))
-    return layer.norm2(query + layer.ffn(query))
-
-
 def enable_checkpointing(model: DriveWorld) -> list[str]:
-    """Recompute instead of store where activations are large: every backbone block (image resolution), the
-    LSS depth net or each BEVFormer layer's sampling (per camera, ``chunked_sca_layer``) and the 3D occupancy
-    convs. Returns the names of the modules changed."""
-    changed = []
-    backbone = model.encoder.backbone
-    for stage in range(1, 5):
-        layer = getattr(backbone, f"layer{stage}")
-        for i in range(len(layer)):
-            layer[i] = Checkpointed(layer[i])
-            changed.append(f"encoder.backbone.layer{stage}.{i}")
-    view = model.encoder.view_transform
-    if isinstance(view, LiftSplatShoot):
-        view.depth_net = Checkpointed(view.depth_net)
-        changed.append("encoder.view_transform.depth_net")
-    else:
-        for i, layer in enumerate(view.layers):
-            layer.forward = functools.partial(chunked_sca_layer, layer)
-            changed.append(f"encoder.view_transform.layers.{i}")
-    model.occupancy_head.conv = Checkpointed(model.occupancy_head.conv)
-    changed.append("occupancy_head.conv")
-    return changed
+    """What ``train.activation_checkpointing`` does to a model: every backbone residual block recomputed in
+    backward (``train.loop.checkpoint_backbone_blocks``), which the encoder follows by checkpointing its view
+    transform (LSS: depth net and pooling; BEVFormer: each camera map sampled on its own, ``_SCALayer``'s
+    ``chunk``). Returns the names of what is checkpointed."""
+    blocks = checkpoint_backbone_blocks(model)
+    names = [name for name, m in model.encoder.backbone.named_modules() if isinstance(m, BasicBlock | Bottleneck)]
+    return [f"encoder.backbone.{name}" for name in names[:blocks]] + ["encoder.view_transform"]
 
 
 def _tensors(value: object) -> Iterator[torch.Tensor]:

@@ -45,6 +45,7 @@ class EncoderConfig:
     sca_heights: int = 4  # BEVFormer reference points per pillar
     sca_points: int = 4  # sampling points per reference point
     sca_layers: int = 1
+    sca_chunk_cameras: int = 0  # BEVFormer maps sampled at a time (0: all; 1 under activation checkpointing)
 
 
 @dataclass
@@ -120,7 +121,8 @@ def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
     if cfg.view_transform == "lss":
         view = LiftSplatShoot(cfg.channels, cfg.channels, grid, cfg.depth_bins)
     else:
-        view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers)
+        view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers,
+                                     cfg.sca_chunk_cameras)
     return BEVEncoder(backbone, neck, view, cfg.stride)
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from driveworld.models.view_transform import scale_intrinsics
+from driveworld.models.view_transform import LiftSplatShoot, SpatialCrossAttention, scale_intrinsics
 
 
 class BEVEncoder(nn.Module):
@@ -19,20 +19,33 @@ class BEVEncoder(nn.Module):
         neck: that list -> (B * N, C, H / stride, W / stride).
         view_transform: (B, N, C, h, w) features, feature-scale intrinsics, cam2ego -> (B, C, Y, X).
         stride: the neck's output stride, used to scale the intrinsics.
+        activation_checkpointing: recompute the view transform in backward (LSS: depth net and pooling;
+            BEVFormer: sampled one camera map at a time). ``train.activation_checkpointing`` turns it on together
+            with the backbone's blocks (``train.loop.checkpoint_backbone_blocks``), so one switch covers the
+            whole encoder.
 
     forward: images (B, N, 3, H, W), intrinsics (B, N, 3, 3) for those images, cam2ego (B, N, 4, 4)
     -> (B, C, Y, X).
     """
 
-    def __init__(self, backbone: nn.Module, neck: nn.Module, view_transform: nn.Module, stride: int) -> None:
+    def __init__(self, backbone: nn.Module, neck: nn.Module, view_transform: nn.Module, stride: int,
+                 activation_checkpointing: bool = False) -> None:
         super().__init__()
         self.backbone = backbone
         self.neck = neck
         self.view_transform = view_transform
         self.stride = stride
+        self.activation_checkpointing = activation_checkpointing
+
+    def checkpointing(self) -> bool:
+        """Whether this forward checkpoints the view transform (only while training)."""
+        return self.training and self.activation_checkpointing
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
         b, n = images.shape[:2]
         feats = self.neck(self.backbone(images.flatten(0, 1)))
         feats = feats.view(b, n, *feats.shape[1:])
-        return self.view_transform(feats, scale_intrinsics(intrinsics, self.stride), cam2ego)
+        k = scale_intrinsics(intrinsics, self.stride)
+        if isinstance(self.view_transform, LiftSplatShoot | SpatialCrossAttention) and self.checkpointing():
+            return self.view_transform(feats, k, cam2ego, checkpointing=True)
+        return self.view_transform(feats, k, cam2ego)

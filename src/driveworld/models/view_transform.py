@@ -4,12 +4,15 @@ Two options, as the paper allows either "Transformers [DETR3D/BEVFormer] or LSS 
 
 * ``LiftSplatShoot`` (default, Philion & Fidler 2020): a categorical depth distribution over D bins times
   context features per pixel, lifted to a frustum, moved to the ego frame with the intrinsics and cam2ego,
-  and sum-pooled into BEV pillars. Pooling follows BEVPoolv2: the frustum -> pillar assignment depends on the
-  cameras only, so it is precomputed as flat indices sorted by pillar and reused while the rig repeats;
-  the feature work is then one gather and one ``index_add``.
+  and sum-pooled into BEV pillars. Pooling follows BEVPoolv2 (Huang & Huang 2022): the frustum -> pillar
+  assignment depends on the cameras only, so it is precomputed as flat point, pixel and pillar indices sorted
+  by pillar and reused while the rig repeats; the feature work is then a gather and a segment sum
+  (``index_add`` over the sorted pillar indices), with an explicit backward of the same form (``_BEVPool``).
 * ``SpatialCrossAttention`` (BEVFormer, Li et al. 2022): learned BEV queries; each pillar carries reference
   points at several heights, projected into every camera; features are sampled bilinearly around them with
-  learned offsets and attention weights and averaged over the cameras that see the pillar.
+  learned offsets and attention weights and averaged over the cameras that see the pillar. Where memory
+  matters (``chunk_cameras``, or activation checkpointing) the feature maps are sampled a few at a time, each
+  chunk recomputed in backward, so the (B * N, C, Q, K) samples never exist at once.
 
 Conventions: ego frame x forward, y left, z up; cameras in OpenCV axes. Both modules take camera features
 (B, N, C, h, w) with intrinsics already scaled to that feature map (``scale_intrinsics``) and return BEV
@@ -25,6 +28,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
+from torch.utils.checkpoint import checkpoint
 
 
 @dataclass(frozen=True)
@@ -104,18 +109,21 @@ def frustum_points(
 
 @dataclass
 class PoolGeometry:
-    """Frustum -> pillar assignment for ``bev_pool``: P in-range points sorted by pillar.
+    """Frustum -> pillar assignment for ``bev_pool``: the P in-range points, sorted by pillar (stable).
 
-    ranks: (P,) flat pillar index b * Y * X + iy * X + ix; point_index: (P,) flat index into (B, N, D, h, w).
+    ranks: (P,) flat pillar index b * Y * X + iy * X + ix, non-decreasing; point_index: (P,) flat index into
+    (B, N, D, h, w); pixel_index: (P,) flat index into (B, N, h, w), the pixel whose context the point carries.
+    Pillars no point falls in stay zero; frustum points outside the grid are not listed.
     """
 
     ranks: torch.Tensor
     point_index: torch.Tensor
+    pixel_index: torch.Tensor
 
 
 def pool_geometry(points: torch.Tensor, grid: BEVGrid) -> PoolGeometry:
     """(B, N, D, h, w, 3) ego points -> the pillars they fall in (points outside the grid are dropped)."""
-    b = points.shape[0]
+    b, _, d, h, w, _ = points.shape
     flat = points.reshape(b, -1, 3)
     ix = torch.floor((flat[..., 0] - grid.x_range[0]) / grid.dx).long()
     iy = torch.floor((flat[..., 1] - grid.y_range[0]) / grid.dy).long()
@@ -126,32 +134,78 @@ def pool_geometry(points: torch.Tensor, grid: BEVGrid) -> PoolGeometry:
     ranks = (batch * grid.ny + iy) * grid.nx + ix
     point_index = torch.arange(valid.numel(), device=points.device)[valid.reshape(-1)]
     ranks, order = ranks[valid].sort(stable=True)
-    return PoolGeometry(ranks=ranks, point_index=point_index[order])
+    point_index = point_index[order]
+    # (b, n, d, v, u) -> (b, n, v, u): drop the depth digit of the flat index
+    pixel_index = torch.div(point_index, d * h * w, rounding_mode="floor") * (h * w) + point_index % (h * w)
+    return PoolGeometry(ranks=ranks, point_index=point_index, pixel_index=pixel_index)
+
+
+class _BEVPool(torch.autograd.Function):
+    """pillar[r] = sum over the points p with ranks[p] = r of depth[point[p]] * feat[pixel[p]].
+
+    Accumulates in float32 (float64 for float64 inputs). Forward: two gathers and a segment sum over the sorted
+    ranks (``index_add_``; on CPU it adds in point order, so the result is deterministic, on CUDA it uses
+    atomics). Backward, explicit instead of autograd's serial ``index_put_(accumulate=True)`` for the gathers:
+    grad_depth[point[p]] = <grad[ranks[p]], feat[pixel[p]]> (each frustum point is listed once) and grad_feat =
+    a scatter-sum over pixels of depth[point[p]] * grad[ranks[p]]. This is BEVPoolv2's (Huang & Huang 2022)
+    formulation without its CUDA kernel. Shapes: depth (B * N * D * h * w,), feat (B * N * h * w, C), indices
+    (P,) -> (num_pillars, C) in the accumulation dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, depth: torch.Tensor, feat: torch.Tensor, point: torch.Tensor, pixel: torch.Tensor,
+                ranks: torch.Tensor, num_pillars: int) -> torch.Tensor:
+        acc = torch.promote_types(feat.dtype, torch.float32)  # float32, or float64 for float64 inputs
+        d = depth.index_select(0, point).to(acc)
+        ctx.save_for_backward(d, feat, point, pixel, ranks)
+        ctx.depth_meta = (depth.shape, depth.dtype)
+        src = feat.index_select(0, pixel).to(acc) * d[:, None]
+        return src.new_zeros(num_pillars, feat.shape[1]).index_add_(0, ranks, src)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        d, feat, point, pixel, ranks = ctx.saved_tensors
+        depth_shape, depth_dtype = ctx.depth_meta
+        grad = grad.to(d.dtype)
+        per_point = grad.index_select(0, ranks)  # (P, C)
+        grad_depth = grad_feat = None
+        if ctx.needs_input_grad[0]:
+            # a backward called inside autocast (e.g. under FlopCounterMode) must not run this bmm in bf16
+            with torch.autocast(grad.device.type, enabled=False):
+                dot = torch.bmm(per_point[:, None], feat.index_select(0, pixel).to(d.dtype)[:, :, None]).view(-1)
+            grad_depth = grad.new_zeros(depth_shape).index_add_(0, point, dot).to(depth_dtype)
+        if ctx.needs_input_grad[1]:
+            grad_feat = grad.new_zeros(feat.shape).index_add_(0, pixel, per_point * d[:, None]).to(feat.dtype)
+        return grad_depth, grad_feat, None, None, None, None
 
 
 def bev_pool(depth: torch.Tensor, context: torch.Tensor, geometry: PoolGeometry,
              grid: BEVGrid) -> torch.Tensor:
-    """Sum-pool depth x context into pillars.
+    """Sum-pool depth x context into pillars (LSS "splat", BEVPoolv2's precomputed-index form).
 
-    depth (B, N, D, h, w) probabilities, context (B, N, C, h, w) -> (B, C, Y, X). Accumulates in float32.
+    depth (B, N, D, h, w) probabilities, context (B, N, C, h, w) -> (B, C, Y, X) in context's dtype,
+    accumulated in float32 (float64 inputs: float64). Empty pillars are zero.
     """
-    b, n, d, h, w = depth.shape
-    c = context.shape[2]
-    p = geometry.point_index
-    pixel = torch.div(p, d * h * w, rounding_mode="floor") * (h * w) + p % (h * w)
-    ctx = context.permute(0, 1, 3, 4, 2).reshape(-1, c)
-    src = depth.reshape(-1)[p, None].float() * ctx[pixel].float()
-    bev = src.new_zeros(b * grid.ny * grid.nx, c).index_add_(0, geometry.ranks, src)
+    b, c = depth.shape[0], context.shape[2]
+    feat = context.permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B * N * h * w, C)
+    bev = _BEVPool.apply(depth.reshape(-1), feat, geometry.point_index, geometry.pixel_index, geometry.ranks,
+                         b * grid.ny * grid.nx)
     return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous().to(context.dtype)
 
 
 class LiftSplatShoot(nn.Module):
-    """LSS view transform: (B, N, C_in, h, w) features -> (B, C_out, Y, X) BEV.
+    """LSS view transform (Philion & Fidler 2020): (B, N, C_in, h, w) features -> (B, C_out, Y, X) BEV.
 
     Args:
         in_channels, out_channels: feature and BEV channels.
         grid: BEV extent; points outside ``grid.z_range`` are dropped, pillars collapse z.
         depth_bins: (start, stop, step) metres; bin centres start + (k + 0.5) step.
+
+    forward(feats, intrinsics (B, N, 3, 3) at feature scale, cam2ego (B, N, 4, 4), checkpointing=False):
+    with ``checkpointing`` (activation checkpointing, while training) the depth net, softmax and pooling are
+    recomputed in backward; only ``feats`` is kept. BatchNorm then sees each batch twice (as mmcv's
+    ``with_cp``), which changes its running statistics' momentum, not the outputs.
     """
 
     def __init__(self, in_channels: int, out_channels: int, grid: BEVGrid,
@@ -177,12 +231,19 @@ class LiftSplatShoot(nn.Module):
         return self._cache.get(intrinsics, cam2ego, hw, lambda k, e, s: pool_geometry(
             frustum_points(k, e, s, self.depths.float()), self.grid))
 
-    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+    def _lift_splat(self, feats: torch.Tensor, geometry: PoolGeometry) -> torch.Tensor:
         b, n, _, h, w = feats.shape
         x = self.depth_net(feats.flatten(0, 1))
         depth = x[:, : self.num_bins].softmax(dim=1).view(b, n, self.num_bins, h, w)
         context = x[:, self.num_bins:].reshape(b, n, -1, h, w)
-        return bev_pool(depth, context, self.geometry(intrinsics, cam2ego, (h, w)), self.grid)
+        return bev_pool(depth, context, geometry, self.grid)
+
+    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
+                checkpointing: bool = False) -> torch.Tensor:
+        geometry = self.geometry(intrinsics, cam2ego, tuple(feats.shape[3:]))
+        if checkpointing and self.training and torch.is_grad_enabled():
+            return checkpoint(self._lift_splat, feats, geometry, use_reentrant=False)
+        return self._lift_splat(feats, geometry)
 
 
 def project_references(
@@ -203,6 +264,23 @@ def project_references(
     visible = ((depth > min_depth) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5)
                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5))
     return uv, visible
+
+
+def _sample_and_weigh(maps: torch.Tensor, ref: torch.Tensor, offsets: torch.Tensor, attn: torch.Tensor,
+                      visible: torch.Tensor) -> torch.Tensor:
+    """Deformable sampling of M camera feature maps (BEVFormer's SCA, Deformable-DETR's sampling).
+
+    maps (M, C, h, w), reference pixels ref (M, Q, Z, 2), offsets (M, Q, Z, P, 2) in feature pixels, attention
+    attn (M, Q, Z * P), visibility (M, Q, Z) -> (M, C, Q): per map and query, the attention-weighted sum of the
+    bilinear samples at ref + offset, points of references the camera does not see weighted 0.
+    """
+    m, q, z, p, _ = offsets.shape
+    h, w = maps.shape[2:]
+    loc = (ref[..., None, :] + offsets).reshape(m, q, z * p, 2)
+    grid = (loc + 0.5) / loc.new_tensor([w, h]) * 2 - 1
+    sampled = F.grid_sample(maps, grid, align_corners=False)  # (M, C, Q, Z * P)
+    weight = attn * visible[..., None].expand(m, q, z, p).reshape(m, q, z * p).to(attn.dtype)
+    return torch.einsum("mcqk,mqk->mcq", sampled, weight)
 
 
 class _SCALayer(nn.Module):
@@ -227,40 +305,68 @@ class _SCALayer(nn.Module):
         nn.init.zeros_(self.weights.weight)
         nn.init.zeros_(self.weights.bias)
 
-    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor,
-                visible: torch.Tensor) -> torch.Tensor:
-        """query (B, Q, C), value (B, N, C, h, w), ref (B, N, Q, Z, 2), visible (B, N, Q, Z) -> (B, Q, C)."""
+    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor, visible: torch.Tensor,
+                chunk: int = 0) -> torch.Tensor:
+        """query (B, Q, C), value (B, N, C, h, w), ref (B, N, Q, Z, 2), visible (B, N, Q, Z) -> (B, Q, C).
+
+        ``chunk`` = 0 samples all B * N maps at once: the (B * N, C, Q, Z * P) samples are one tensor, which the
+        weighted sum keeps for backward (31.5 GB at the paper setting). ``chunk`` = k > 0 samples k maps (of
+        the flattened B * N) at a time, each chunk under activation checkpointing while gradients are
+        recorded, and accumulates the camera sum as it goes: only one chunk's samples exist, in forward and
+        again in backward, for one more ``grid_sample`` per chunk. Both give the same result.
+        """
         b, q, c = query.shape
-        n, h, w = value.shape[1], value.shape[3], value.shape[4]
-        k = self.num_heights * self.num_points
-        offsets = self.offsets(query).view(b, 1, q, self.num_heights, self.num_points, 2)
-        attn = self.weights(query).view(b, 1, q, k).softmax(dim=-1)
-        loc = (ref[..., None, :] + offsets).reshape(b * n, q, k, 2)
-        size = loc.new_tensor([w, h])
-        sampled = F.grid_sample(value.flatten(0, 1), (loc + 0.5) / size * 2 - 1, align_corners=False)
-        mask = visible[..., None].expand(b, n, q, self.num_heights, self.num_points).reshape(b, n, q, k)
-        weight = (attn * mask.to(attn.dtype)).reshape(b * n, q, k)
-        per_camera = torch.einsum("mcqk,mqk->mcq", sampled, weight).view(b, n, c, q)
-        cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(per_camera.dtype)  # (B, Q)
-        agg = per_camera.sum(dim=1) / cameras[:, None]
+        n = value.shape[1]
+        z, p = self.num_heights, self.num_points
+        offsets = self.offsets(query).view(b, q, z, p, 2)
+        attn = self.weights(query).view(b, q, z * p).softmax(dim=-1)
+        maps, ref, visible_maps = value.flatten(0, 1), ref.flatten(0, 1), visible.flatten(0, 1)
+        if chunk <= 0:
+            per_camera = _sample_and_weigh(maps, ref, offsets[:, None].expand(b, n, q, z, p, 2).flatten(0, 1),
+                                           attn[:, None].expand(b, n, q, z * p).flatten(0, 1), visible_maps)
+            total = per_camera.view(b, n, c, q).sum(dim=1)
+        else:
+            total = None
+            frame = torch.arange(b * n, device=query.device) // n  # (B * N,) batch row of every map
+            save = torch.is_grad_enabled()
+            for i in range(0, b * n, chunk):
+                rows = frame[i:i + chunk]
+                args = (maps[i:i + chunk], ref[i:i + chunk], offsets.index_select(0, rows),
+                        attn.index_select(0, rows), visible_maps[i:i + chunk])
+                part = (checkpoint(_sample_and_weigh, *args, use_reentrant=False) if save
+                        else _sample_and_weigh(*args))
+                # the sum over cameras, in the dtype of the unchunked path
+                total = (part.new_zeros(b, c, q) if total is None else total).index_add(0, rows, part)
+        cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(total.dtype)  # (B, Q)
+        agg = total / cameras[:, None]
         query = self.norm1(query + self.proj(agg.transpose(1, 2)))
         return self.norm2(query + self.ffn(query))
 
 
 class SpatialCrossAttention(nn.Module):
-    """BEVFormer-style view transform: (B, N, C, h, w) features -> (B, C, Y, X) BEV.
+    """BEVFormer-style view transform (Li et al. 2022, Sec. 3.3): (B, N, C, h, w) features -> (B, C, Y, X) BEV.
 
     Args:
         channels: C of features, queries and output.
         grid: BEV extent; each pillar has ``num_heights`` reference points evenly spread over z_range.
         num_points: sampling points per reference point.
         num_layers: stacked cross-attention layers.
+        chunk_cameras: 0 samples every camera feature map at once; k > 0 samples k maps at a time, each chunk
+            recomputed in backward (``_SCALayer.forward``). Same outputs and gradients, less memory, one more
+            ``grid_sample`` per map in backward.
+
+    forward(feats, intrinsics (B, N, 3, 3) at feature scale, cam2ego (B, N, 4, 4), checkpointing=False):
+    ``checkpointing`` (activation checkpointing) samples one map at a time unless ``chunk_cameras`` says
+    otherwise.
     """
 
     def __init__(self, channels: int, grid: BEVGrid, num_heights: int = 4, num_points: int = 4,
-                 num_layers: int = 1) -> None:
+                 num_layers: int = 1, chunk_cameras: int = 0) -> None:
         super().__init__()
+        if chunk_cameras < 0:
+            raise ValueError(f"chunk_cameras must be >= 0, got {chunk_cameras}")
         self.grid = grid
+        self.chunk_cameras = chunk_cameras
         self.queries = nn.Embedding(grid.ny * grid.nx, channels)
         nn.init.normal_(self.queries.weight, std=0.02)
         self.value = nn.Conv2d(channels, channels, 1)
@@ -272,12 +378,14 @@ class SpatialCrossAttention(nn.Module):
         self.register_buffer("references", refs, persistent=False)  # (Y * X, Z, 3)
         self._cache = _GeometryCache()
 
-    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
+                checkpointing: bool = False) -> torch.Tensor:
         b, n, c, h, w = feats.shape
         ref, visible = self._cache.get(intrinsics, cam2ego, (h, w), lambda k, e, s: project_references(
             self.references.float(), k, e, s))
+        chunk = self.chunk_cameras or (1 if checkpointing and self.training else 0)
         value = self.value(feats.flatten(0, 1)).view(b, n, c, h, w)
         query = self.queries.weight[None].expand(b, -1, -1)
         for layer in self.layers:
-            query = layer(query, value, ref.to(value.dtype), visible)
+            query = layer(query, value, ref.to(value.dtype), visible, chunk=chunk)
         return query.transpose(1, 2).reshape(b, c, self.grid.ny, self.grid.nx)

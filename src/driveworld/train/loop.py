@@ -86,10 +86,14 @@ def checkpoint_backbone_blocks(model: nn.Module) -> int:
     """Recompute every ResNet residual block in the backward pass instead of storing its activations (the
     bulk of the memory at 6 x T images of 900 x 1600). The forward is replaced per instance, so state-dict
     keys do not change. BatchNorm running statistics see each batch twice (forward and recomputation), as
-    with mmcv's ``with_cp``. Returns the number of blocks."""
+    with mmcv's ``with_cp``. Every module with an ``activation_checkpointing`` switch (``BEVEncoder``: its view
+    transform) gets it turned on. Returns the number of blocks."""
     blocks = [m for m in model.modules() if isinstance(m, BasicBlock | Bottleneck)]
     for block in blocks:
         block.forward = functools.partial(checkpoint, block.forward, use_reentrant=False)
+    for module in model.modules():  # BEVEncoder: the view transform too, so one switch covers the encoder
+        if hasattr(module, "activation_checkpointing"):
+            module.activation_checkpointing = True
     return len(blocks)
 
 
