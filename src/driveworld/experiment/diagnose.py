@@ -1,0 +1,87 @@
+"""Can the encoder learn occupancy from the images at all? Fit a few clips of different scenes, score on them.
+
+    python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --clips 6 --steps 300 \
+        --out runs/diag_fit
+
+When pre-training scores no better than the label prior (per-voxel majority), either the budget is too small or
+the image pathway (backbone -> view transform -> BEV -> occupancy head) is broken. This separates the two: it
+trains the single-frame occupancy objective (images only: no actions, no temporal state that could tell clips
+apart) on one clip from each of ``--clips`` scenes, without augmentation, and scores the same clips. The label
+prior fitted to those very clips cannot be exact for all of them (the scenes differ), so a model far above it
+has read the images; a model at the prior has not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from driveworld import keys
+from driveworld.classes import NUM_OCC_CLASSES
+from driveworld.config import apply_overrides, run_preset
+from driveworld.eval.occupancy3d import OccupancyMetrics
+from driveworld.train.checkpoint import atomic_write_json
+
+
+def one_clip_per_scene(dataset, n: int) -> list[int]:
+    """The middle clip of each of the first ``n`` scenes of ``dataset`` (indices into ``dataset.clips``)."""
+    scene_of = dataset.index.arrays["scene"]
+    by_scene: dict[int, list[int]] = {}
+    for i, start in enumerate(dataset.clips):
+        by_scene.setdefault(int(scene_of[start]), []).append(i)
+    return [members[len(members) // 2] for _, members in sorted(by_scene.items())[:n]]
+
+
+def prior_scores(dataset) -> dict[str, float]:
+    """Per-voxel majority of the current frames of ``dataset``'s clips, scored on those same frames."""
+    frames = []
+    for i in range(len(dataset)):
+        clip = dataset[i]
+        t = clip[keys.IMAGES].shape[0] - 1
+        frames.append((clip[keys.OCC][t], clip[keys.OCC_MASK_CAMERA][t]))
+    counts = sum(torch.nn.functional.one_hot(occ.long(), NUM_OCC_CLASSES) for occ, _ in frames)
+    majority = counts.argmax(-1)
+    metric = OccupancyMetrics(NUM_OCC_CLASSES)
+    for occ, mask in frames:
+        metric.update(majority[None], occ[None], mask[None])
+    scores = metric.compute()
+    return {"prior_occ_miou_t0": scores["occ_miou"], "prior_occ_iou_t0": scores["occ_iou"]}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from driveworld.pretrain import default_dataset_factory, run_pretrain
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("index")
+    p.add_argument("--clips", type=int, default=6, help="one clip from each of this many train scenes")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--out", required=True)
+    p.add_argument("--set", nargs="*", default=[], help="further config overrides")
+    args = p.parse_args(argv)
+    cfg = apply_overrides(run_preset(args.preset), [
+        f"data.root={args.index}", "objective=occ_single_frame", f"train.steps={args.steps}", "train.eval_every=0",
+        "train.eval_clips=0", "data.augment=false", f"train.ckpt_every={args.steps}", *args.set])
+    chosen: list[int] = []
+
+    def factory(c, split):  # the same clips for training and for scoring
+        dataset = default_dataset_factory(c, "train")
+        if not chosen:
+            chosen.extend(one_clip_per_scene(dataset, args.clips))
+        dataset.clips = [dataset.clips[i] for i in chosen]
+        return dataset
+
+    summary = run_pretrain(cfg, Path(args.out), dataset_factory=factory)
+    result = {"clips": len(chosen), "steps": summary["step"], **summary["eval"],
+              **prior_scores(factory(cfg, "train"))}
+    atomic_write_json(Path(args.out) / "diagnose.json", result)
+    print(json.dumps({k: v for k, v in result.items() if "IoU_" not in k}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
