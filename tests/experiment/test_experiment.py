@@ -109,6 +109,24 @@ def test_interrupted_runs_resume_and_unstarted_ones_restart(tmp_path):
     assert runner._prepare_run_dir(tmp_path / "absent", cfg) is False
 
 
+def test_a_run_locked_by_another_process_is_waited_for(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "finetune" / "some_run"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from driveworld.experiment.runner import run_lock\n"
+                               f"with run_lock(Path({str(run)!r})):\n print('held', flush=True); time.sleep(1.5)"],
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    said, start = [], time.monotonic()
+    with runner.run_lock(run, said.append):
+        waited = time.monotonic() - start
+    holder.wait()
+    assert said and "another process" in said[0] and waited > 0.5
+
+
 def test_every_ablation_variant_is_a_valid_configuration(tmp_path):
     from driveworld.pretrain import build_model
 

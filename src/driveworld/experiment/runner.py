@@ -15,11 +15,13 @@ directory holding a different configuration than the one asked for is an error, 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from driveworld.config import ConfigError, RunConfig, apply_overrides, diff_keys, from_yaml, run_preset
@@ -112,6 +114,24 @@ def _prepare_run_dir(run: Path, cfg: RunConfig) -> bool | None:
     return False
 
 
+@contextlib.contextmanager
+def run_lock(run: Path, say: Say = _say) -> Iterator[None]:
+    """An exclusive lock on ``run`` (a file beside it), so that two experiment commands sharing an ``--out``
+    (main and scale both fine-tune "scratch") never train one run directory at once: the second waits and then
+    finds the run finished."""
+    run.parent.mkdir(parents=True, exist_ok=True)
+    with open(run.parent / f".{run.name}.lock", "w") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            say(f"[experiment] {run} is being trained by another process: waiting for it")
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     """Run ``fn`` and add its wall time to ``run/cost.json`` (summed over resumed segments)."""
     cost_path = run / "cost.json"
@@ -137,9 +157,6 @@ def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say:
     if not train:
         return run
     cfg = pretrain_config(p, budget, index)
-    resume = _prepare_run_dir(run, cfg)
-    if resume is None:
-        return run
 
     def factory(c: RunConfig, split: str):
         dataset = default_dataset_factory(c, split)
@@ -147,8 +164,12 @@ def ensure_pretrain(p: Pretraining, budget: Budget, index: Path, out: Path, say:
             keep_fraction(dataset, p.fraction, seed=0)
         return dataset
 
-    say(f"[experiment] pre-training {run.name} ({budget.pretrain_steps} steps{', resumed' if resume else ''})")
-    _timed(run, lambda: run_pretrain(cfg, run, resume=resume, dataset_factory=factory))
+    with run_lock(run, say):
+        resume = _prepare_run_dir(run, cfg)
+        if resume is not None:
+            say(f"[experiment] pre-training {run.name} ({budget.pretrain_steps} steps"
+                f"{', resumed' if resume else ''})")
+            _timed(run, lambda: run_pretrain(cfg, run, resume=resume, dataset_factory=factory))
     return run
 
 
@@ -161,11 +182,12 @@ def ensure_finetune(row: Row, budget: Budget, index: Path, init: Path | None, se
     if not train:
         return run
     cfg = finetune_config(row, budget, index, "scratch" if init is None else str(init), seed)
-    resume = _prepare_run_dir(run, cfg)
-    if resume is None:
-        return run
-    say(f"[experiment] fine-tuning {run.name} ({budget.finetune_steps} steps{', resumed' if resume else ''})")
-    _timed(run, lambda: run_finetune(cfg, run, resume=resume))
+    with run_lock(run, say):
+        resume = _prepare_run_dir(run, cfg)
+        if resume is not None:
+            say(f"[experiment] fine-tuning {run.name} ({budget.finetune_steps} steps"
+                f"{', resumed' if resume else ''})")
+            _timed(run, lambda: run_finetune(cfg, run, resume=resume))
     return run
 
 
