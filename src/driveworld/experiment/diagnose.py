@@ -8,7 +8,8 @@ the image pathway (backbone -> view transform -> BEV -> occupancy head) is broke
 trains the single-frame occupancy objective (images only: no actions, no temporal state that could tell clips
 apart) on one clip from each of ``--clips`` scenes, without augmentation, and scores the same clips. The label
 prior fitted to those very clips cannot be exact for all of them (the scenes differ), so a model far above it
-has read the images; a model at the prior has not.
+has read the images; a model at the prior has not. ``probe`` then measures how much the fitted model's output
+depends on the images at all (``--probe-only`` for a run fitted before).
 """
 
 from __future__ import annotations
@@ -52,6 +53,34 @@ def prior_scores(dataset) -> dict[str, float]:
     return {"prior_occ_miou_t0": scores["occ_miou"], "prior_occ_iou_t0": scores["occ_iou"]}
 
 
+def probe(run: str | Path, n_clips: int) -> dict[str, float]:
+    """Does a fitted run's prediction depend on the images? On the run's chosen clips: the BEV features' std
+    across clips and across cells, the share of current-frame voxels whose predicted class differs between the
+    first two clips (and the same for the ground truth), and the share that changes when the images are zeroed."""
+    from driveworld.config import load_config
+    from driveworld.data.collate import collate_clips
+    from driveworld.pretrain import build_model, default_dataset_factory
+    from driveworld.train.checkpoint import load_checkpoint, load_weights
+
+    run = Path(run)
+    cfg = load_config(run / "config.yaml")
+    model = build_model(cfg)
+    model.load_state_dict(load_weights(load_checkpoint(run).path))
+    model.eval()
+    dataset = default_dataset_factory(cfg, "train")
+    dataset.clips = [dataset.clips[i] for i in one_clip_per_scene(dataset, n_clips)]
+    batch = collate_clips([dataset[i] for i in range(len(dataset))])
+    t = batch[keys.IMAGES].shape[1] - 1
+    with torch.no_grad():
+        out = model.predict(batch)
+        blind = model.predict({**batch, keys.IMAGES: torch.zeros_like(batch[keys.IMAGES])})
+    bev, pred, gt = out["bev"][:, t].float(), out["occupancy"][:, t].argmax(1), batch[keys.OCC][:, t]
+    return {"bev_std_across_clips": float(bev.std(0).mean()), "bev_std_across_cells": float(bev.std((2, 3)).mean()),
+            "pred_differs_clip0_clip1": float((pred[0] != pred[1]).float().mean()),
+            "gt_differs_clip0_clip1": float((gt[0] != gt[1]).float().mean()),
+            "pred_changes_without_images": float((blind["occupancy"][:, t].argmax(1) != pred).float().mean())}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from driveworld.pretrain import default_dataset_factory, run_pretrain
 
@@ -62,7 +91,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--preset", default="cpu")
     p.add_argument("--out", required=True)
     p.add_argument("--set", nargs="*", default=[], help="further config overrides")
+    p.add_argument("--probe-only", action="store_true", help="train nothing: probe the fitted run in --out")
     args = p.parse_args(argv)
+    if args.probe_only:
+        print(json.dumps(probe(args.out, args.clips), indent=1))
+        return 0
     cfg = apply_overrides(run_preset(args.preset), [
         f"data.root={args.index}", "objective=occ_single_frame", f"train.steps={args.steps}", "train.eval_every=0",
         "train.eval_clips=0", "data.augment=false", f"train.ckpt_every={args.steps}", *args.set])
@@ -77,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     summary = run_pretrain(cfg, Path(args.out), dataset_factory=factory)
     result = {"clips": len(chosen), "steps": summary["step"], **summary["eval"],
-              **prior_scores(factory(cfg, "train"))}
+              **prior_scores(factory(cfg, "train")), **probe(args.out, args.clips)}
     atomic_write_json(Path(args.out) / "diagnose.json", result)
     print(json.dumps({k: v for k, v in result.items() if "IoU_" not in k}, indent=1))
     return 0
