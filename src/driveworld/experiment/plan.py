@@ -38,8 +38,9 @@ BUDGETS: dict[str, Budget] = {
     # CI: checks the machinery only (a few minutes on 2 cores).
     "smoke": Budget("debug", "tiny", pretrain_scenes=2, finetune_scenes=3, pretrain_steps=3, finetune_steps=3,
                     eval_clips=2, keyframes=8, extra=("train.log_every=1",)),
-    # 2 cores: the `cpu` model preset (0.7-1.5 s a step), worlds of 12 + 8 `small` scenes (20 keyframes each).
-    "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=200,
+    # 2 cores: the `cpu` model preset (0.7-1.5 s a step alone, 2-4 s beside other jobs), worlds of 12 + 8 `small`
+    # scenes (20 keyframes each); main = 2 pre-trainings + 12 fine-tunings.
+    "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=100,
                   eval_clips=32),
 }
 
