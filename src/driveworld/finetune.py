@@ -13,7 +13,6 @@ missing and unexpected keys). ``--fraction F`` fine-tunes on the clips of a seed
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
@@ -28,11 +27,11 @@ from driveworld.data import DataError
 from driveworld.data.collate import collate_clips
 from driveworld.downstream_eval import evaluate, markdown_tables
 from driveworld.models.downstream import TASKS, DownstreamModel, build_downstream
-from driveworld.pretrain import add_pretrain_arguments, open_run_dir, resolve_cli_config
+from driveworld.pretrain import add_pretrain_arguments, open_run_dir, run_training_command
 from driveworld.train import rng
 from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, load_checkpoint
 from driveworld.train.distributed import barrier, init_distributed, shutdown
-from driveworld.train.loop import TrainingDiverged, to_device, train
+from driveworld.train.loop import to_device, train
 
 log = logging.getLogger(__name__)
 
@@ -160,24 +159,13 @@ def _fail(err: BaseException, code: int) -> int:
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
-    try:
-        tasks = TASKS if args.tasks == "all" else tuple(t.strip() for t in args.tasks.split(",") if t.strip())
-        unknown = sorted(set(tasks) - set(TASKS))
-        if unknown:
-            raise ConfigError(f"--tasks: unknown {unknown}; choose from {', '.join(TASKS)} or 'all'")
-        args.overrides = [f"downstream.tasks=[{','.join(tasks)}]", f"downstream.init={args.init}",
-                          f"downstream.fraction={args.fraction}"] + list(args.overrides)
-        cfg = resolve_cli_config(args)
-        if not cfg.data.root:
-            raise ConfigError("no data: pass --data ROOT_OR_INDEX (or set data.root)")
-        summary = run_finetune(cfg, Path(args.out), resume=args.resume)
-    except (ConfigError, DataError, CheckpointError, FileExistsError, FileNotFoundError, ValueError) as err:
-        return _fail(err, 2)
-    except TrainingDiverged as err:
-        return _fail(err, 1)
-    if summary["rank"] == 0:
-        print(json.dumps(summary))
-    return 0
+    tasks = TASKS if args.tasks == "all" else tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    unknown = sorted(set(tasks) - set(TASKS))
+    if unknown:
+        return _fail(ConfigError(f"--tasks: unknown {unknown}; choose from {', '.join(TASKS)} or 'all'"), 2)
+    args.overrides = [f"downstream.tasks=[{','.join(tasks)}]", f"downstream.init={args.init}",
+                      f"downstream.fraction={args.fraction}"] + list(args.overrides)
+    return run_training_command(args, lambda cfg, out, resume: run_finetune(cfg, out, resume=resume), (ValueError,))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

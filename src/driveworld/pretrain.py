@@ -286,19 +286,26 @@ def _fail(err: BaseException, code: int) -> int:
     return code
 
 
-def cmd_pretrain(args: argparse.Namespace) -> int:
+def run_training_command(args: argparse.Namespace, run: Callable[[RunConfig, Path, bool], dict],
+                         user_errors: tuple[type[BaseException], ...] = ()) -> int:
+    """The body of `driveworld pretrain` / `finetune`: resolve the config, ``run(cfg, out, resume)``, print the
+    summary on rank 0. Bad input exits 2 with one line, a diverged run 1."""
     try:
         cfg = resolve_cli_config(args)
         if not cfg.data.root:
             raise ConfigError("no data: pass --data ROOT_OR_INDEX (or set data.root)")
-        summary = run_pretrain(cfg, Path(args.out), resume=args.resume)
-    except (ConfigError, DataError, CheckpointError, FileExistsError, FileNotFoundError) as err:
+        summary = run(cfg, Path(args.out), args.resume)
+    except (ConfigError, DataError, CheckpointError, FileExistsError, FileNotFoundError, *user_errors) as err:
         return _fail(err, 2)
     except TrainingDiverged as err:
         return _fail(err, 1)
     if summary["rank"] == 0:
         print(json.dumps(summary))
     return 0
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    return run_training_command(args, lambda cfg, out, resume: run_pretrain(cfg, out, resume=resume))
 
 
 def cmd_export_encoder(args: argparse.Namespace) -> int:
