@@ -8,8 +8,7 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from driveworld import keys
-from driveworld.classes import FREE
+from driveworld.bench import step as bench_step
 from driveworld.models.build import WorldModelConfig, preset
 
 
@@ -28,37 +27,9 @@ def camera_rig(num_cameras: int, height: int, width: int) -> tuple[torch.Tensor,
 
 
 def make_batch(cfg: WorldModelConfig, batch_size: int = 1, seed: int = 0) -> dict:
-    """A clip of T observed + L future frames with every label the world model reads."""
-    g = torch.Generator().manual_seed(seed)
-    b, t, n = batch_size, cfg.observe_steps, cfg.num_cameras
-    total = t + cfg.imagine_steps
+    """A clip of T observed + L future frames with every label the world model reads, on ``camera_rig``."""
     h, w = cfg.image_size
-    x, y, z = cfg.occ_size
-    intrinsics, cam2ego = camera_rig(n, h, w)
-    occ = torch.full((b, total, x, y, z), FREE)
-    occ[..., 0] = torch.randint(0, FREE, (b, total, x, y), generator=g)
-    occ[..., 1] = torch.where(torch.rand(b, total, x, y, generator=g) < 0.2, 4, FREE)  # cars
-    m = 8
-    boxes = torch.zeros(b, total, m, 9)
-    boxes[..., :2] = torch.rand(b, total, m, 2, generator=g) * 60 - 30
-    boxes[..., 7:9] = torch.randn(b, total, m, 2, generator=g)
-    labels = torch.randint(-1, 10, (b, total, m), generator=g)
-    return {
-        keys.IMAGES: torch.randn(b, t, n, 3, h, w, generator=g),
-        keys.INTRINSICS: intrinsics.expand(b, t, n, 3, 3).clone(),
-        keys.CAM2EGO: cam2ego.expand(b, t, n, 4, 4).clone(),
-        keys.EGO2GLOBAL: torch.eye(4, dtype=torch.float64).expand(b, total, 4, 4).clone(),
-        keys.TIMESTAMPS: torch.arange(total).expand(b, total) * 500_000,
-        keys.ACTIONS: torch.randn(b, total, 2, generator=g),
-        keys.OCC: occ,
-        keys.OCC_MASK_CAMERA: torch.rand(b, total, x, y, z, generator=g) > 0.2,
-        keys.OCC_MASK_LIDAR: torch.rand(b, total, x, y, z, generator=g) > 0.2,
-        keys.FLOW: torch.randn(b, total, x, y, z, 2, generator=g),
-        keys.HAS_FLOW: torch.ones(b, dtype=torch.bool),
-        keys.BOXES: boxes,
-        keys.BOX_LABELS: labels,
-        keys.BOX_COUNT: (labels >= 0).sum(-1),
-    }
+    return bench_step.synthetic_batch(cfg, batch_size, seed, rig=camera_rig(cfg.num_cameras, h, w), car_layer=True)
 
 
 @pytest.fixture

@@ -54,16 +54,21 @@ def nuscenes_rig(num_cameras: int, image_size: tuple[int, int]) -> tuple[torch.T
     return intrinsics, cam2ego
 
 
-def synthetic_batch(cfg: WorldModelConfig, batch_size: int, seed: int = 0,
-                    device: torch.device | None = None) -> dict[str, torch.Tensor]:
-    """A clip batch with every key the world model reads, random content on the nuScenes rig."""
+def synthetic_batch(cfg: WorldModelConfig, batch_size: int, seed: int = 0, device: torch.device | None = None,
+                    rig: tuple[torch.Tensor, torch.Tensor] | None = None,
+                    car_layer: bool = False) -> dict[str, torch.Tensor]:
+    """A clip batch with every key the world model reads, random content. ``rig``: (intrinsics (N, 3, 3),
+    cam2ego (N, 4, 4)), by default the nuScenes rig; ``car_layer``: cars (class 4) scattered over the second
+    height layer, above the random ground layer (the tests' clips)."""
     g = torch.Generator().manual_seed(seed)
     b, t, n = batch_size, cfg.observe_steps, cfg.num_cameras
     total = t + cfg.imagine_steps
     x, y, z = cfg.occ_size
-    intrinsics, cam2ego = nuscenes_rig(n, cfg.image_size)
+    intrinsics, cam2ego = rig if rig is not None else nuscenes_rig(n, cfg.image_size)
     occ = torch.full((b, total, x, y, z), FREE)
     occ[..., 0] = torch.randint(0, FREE, (b, total, x, y), generator=g)
+    if car_layer:
+        occ[..., 1] = torch.where(torch.rand(b, total, x, y, generator=g) < 0.2, 4, FREE)
     boxes = torch.zeros(b, total, 8, 9)
     boxes[..., :2] = torch.rand(b, total, 8, 2, generator=g) * 60 - 30
     boxes[..., 7:9] = torch.randn(b, total, 8, 2, generator=g)
@@ -84,7 +89,7 @@ def synthetic_batch(cfg: WorldModelConfig, batch_size: int, seed: int = 0,
         keys.BOX_LABELS: labels,
         keys.BOX_COUNT: (labels >= 0).sum(-1),
     }
-    return {k: v.to(device) for k, v in batch.items()}
+    return batch if device is None else {k: v.to(device) for k, v in batch.items()}
 
 
 def autocast(device: torch.device, dtype: str) -> contextlib.AbstractContextManager:
