@@ -40,6 +40,13 @@ class LossConfig:
         visibility, the standard for camera-only training) or "mask_lidar".
     class_weights: optional per-class CE weights (18 for Occ3D); losses are then means over voxels of
         weight[target] * CE.
+    class_weighting: where ``class_weights`` is None, "enet" derives them from the training labels before the
+        first step (``pretrain.run_pretrain``; stored in the run's config.yaml, so a resumed run keeps them):
+        ENet's 1 / ln(1.02 + f_c) (Paszke et al. 2016), scaled so that their mean over the label distribution
+        is 1 and the occupancy term keeps its weight in Eq. 3. Occupancy is ~85 % free and a car is 0.04 % of
+        the visible voxels of our world, so unweighted CE settles on the label prior (docs/results/pretrain.md:
+        mIoU 0.083 against the prior's 0.087 when fitting 8 clips; 0.134 with these weights). Occupancy
+        networks weight their CE the same way (SurroundOcc, Occ3D's baselines). "none": unweighted CE.
     """
 
     kl: float = 1.0
@@ -54,13 +61,27 @@ class LossConfig:
     free_nats: float = 1.0
     visibility: Literal["ignore", "mask_camera", "mask_lidar"] = "mask_camera"
     class_weights: tuple[float, ...] | None = None
+    class_weighting: Literal["none", "enet"] = "none"
 
     def __post_init__(self) -> None:
         if self.visibility not in ("ignore", "mask_camera", "mask_lidar"):
             raise ValueError(f"visibility must be 'ignore', 'mask_camera' or 'mask_lidar', "
                              f"got {self.visibility!r}")
+        if self.class_weighting not in ("none", "enet"):
+            raise ValueError(f"class_weighting must be 'none' or 'enet', got {self.class_weighting!r}")
         if not 0.0 <= self.kl_balance <= 1.0:
             raise ValueError(f"kl_balance is a mixing weight in [0, 1], got {self.kl_balance}")
+
+
+def enet_class_weights(frequencies: torch.Tensor | list[float], c: float = 1.02) -> tuple[float, ...]:
+    """Per-class CE weights 1 / ln(c + f_c) from label frequencies f (K,) (any scale; normalised here), scaled
+    so that sum_c f_c w_c = 1. Classes absent from the labels get the largest weight, 1 / ln(c)."""
+    f = torch.as_tensor(frequencies, dtype=torch.float64)
+    if f.ndim != 1 or (f < 0).any() or f.sum() <= 0:
+        raise ValueError(f"class frequencies must be a non-negative (K,) vector with a positive sum, got {f}")
+    f = f / f.sum()
+    w = 1.0 / torch.log(c + f)
+    return tuple(float(x) for x in w / (f * w).sum())
 
 
 def gaussian_kl(p: Gaussian, q: Gaussian) -> torch.Tensor:

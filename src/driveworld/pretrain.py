@@ -14,6 +14,7 @@ bookkeeping keys may change (``train.loop.RESUMABLE``).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import sys
@@ -39,6 +40,7 @@ from driveworld.config import (
 from driveworld.data import DataError
 from driveworld.data.collate import collate_clips
 from driveworld.eval.occupancy3d import OccupancyMetrics
+from driveworld.losses import enet_class_weights
 from driveworld.models.build import build_occ_pretrain_model, build_world_model
 from driveworld.train import rng
 from driveworld.train.checkpoint import (
@@ -146,6 +148,24 @@ def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> 
         atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
 
 
+def with_class_weights(cfg: RunConfig, dataset: Dataset) -> RunConfig:
+    """``cfg`` with ``model.loss.class_weights`` derived from ``dataset``'s labels where
+    ``model.loss.class_weighting`` asks for it and none are set (a copy; ``cfg`` itself is unchanged)."""
+    loss = cfg.model.loss
+    if loss.class_weighting == "none" or loss.class_weights is not None:
+        return cfg
+    if not hasattr(dataset, "class_frequencies"):
+        raise ConfigError(f"model.loss.class_weighting={loss.class_weighting!r} derives the weights from a "
+                          f"ClipDataset's labels, and {type(dataset).__name__} has no class_frequencies(): "
+                          "set model.loss.class_weights explicitly")
+    counts = dataset.class_frequencies(cfg.model.num_classes, visibility=loss.visibility)
+    out = copy.deepcopy(cfg)
+    out.model.loss.class_weights = tuple(round(w, 4) for w in enet_class_weights(counts.tolist()))
+    log.info("occupancy class weights (%s, from %d labelled voxels): %s", loss.class_weighting, int(counts.sum()),
+             out.model.loss.class_weights)
+    return out
+
+
 def run_pretrain(cfg: RunConfig, out_dir: Path, resume: bool = False, dataset_factory: DatasetFactory | None = None,
                  collate_fn: Collate | None = None,
                  evaluate: Callable[[nn.Module], dict[str, float]] | None = None) -> dict:
@@ -163,8 +183,9 @@ def run_pretrain(cfg: RunConfig, out_dir: Path, resume: bool = False, dataset_fa
     collate = collate_fn or collate_clips
     env = init_distributed(cfg.train.device)
     try:
-        open_run_dir(cfg, out_dir, resume, env.is_main)
         dataset = factory(cfg, "train")
+        cfg = with_class_weights(cfg, dataset)
+        open_run_dir(cfg, out_dir, resume, env.is_main)
         if evaluate is None:
             evaluate = _LazyEvaluator(factory, cfg, collate, env.device)
         model = build_model(cfg)

@@ -199,3 +199,36 @@ def test_recorded_problems_and_non_finite_poses_refuse_clips(world, tmp_path):
 def test_openscene_index_without_a_map_refuses_map_size(world):
     with pytest.raises(DataError, match="no map for location 'town-00'.*map_size=None"):
         ClipDataset(world.os_index, map_size=(50, 50))
+
+
+@pytest.mark.parametrize("visibility", ["mask_camera", "ignore"])
+def test_class_frequencies_count_the_visible_labels_of_the_covered_keyframes(world, visibility):
+    ds = ClipDataset(world.nus_index, T=2, L=1, occ_size=(100, 100, 8))
+    counts = ds.class_frequencies(18, every=1, visibility=visibility)
+    expected = torch.zeros(18, dtype=torch.long)
+    frames = sorted({f for s in ds.clips for f in range(s, s + 3)})
+    for f in frames:
+        lab = ds._occupancy(f)
+        sem = torch.from_numpy(lab.semantics)
+        if visibility == "mask_camera":
+            sem = sem[torch.from_numpy(lab.mask_camera)]
+        expected += torch.bincount(sem.flatten().long(), minlength=18)
+    assert counts.tolist() == expected.tolist()
+    assert counts.sum() == (100 * 100 * 8 * len(frames) if visibility == "ignore" else expected.sum())
+    with pytest.raises(ValueError, match="visibility"):
+        ds.class_frequencies(18, visibility="mask_radar")
+
+
+def test_enet_class_weighting_derives_the_weights_from_the_training_labels(world):
+    from driveworld.config import ConfigError, apply_overrides, run_preset
+    from driveworld.pretrain import with_class_weights
+
+    cfg = apply_overrides(run_preset("debug"), ["model.loss.class_weighting=enet"])
+    ds = ClipDataset(world.nus_index, T=2, L=2, occ_size=cfg.model.occ_size)
+    out = with_class_weights(cfg, ds)
+    assert cfg.model.loss.class_weights is None  # the input config is not modified
+    w = out.model.loss.class_weights
+    assert len(w) == 18 and w[OCC["free"]] == min(w)
+    assert with_class_weights(out, ds) is out  # weights already set (a resumed run's config.yaml): kept
+    with pytest.raises(ConfigError, match="class_weights explicitly"):
+        with_class_weights(cfg, [{}])

@@ -54,3 +54,17 @@ def test_loss_config_validates():
         LossConfig(visibility="camera")
     with pytest.raises(ValueError):
         LossConfig(kl_balance=1.5)
+
+
+def test_enet_class_weights_favour_rare_classes_and_keep_the_mean_weight_at_one():
+    from driveworld.losses import enet_class_weights
+
+    counts = [5, 0, 100, 10_000]
+    w = torch.tensor(enet_class_weights(counts))
+    f = torch.tensor(counts, dtype=torch.float64) / sum(counts)
+    assert w[1] > w[0] > w[2] > w[3] > 0  # an absent class gets the largest weight
+    assert float((f * w).sum()) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="non-negative"):
+        enet_class_weights([0, 0])
+    with pytest.raises(ValueError, match="class_weighting"):
+        LossConfig(class_weighting="median")

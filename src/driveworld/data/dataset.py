@@ -246,6 +246,20 @@ class ClipDataset(Dataset):
         except (UnidentifiedImageError, OSError, SyntaxError) as err:
             raise DataError(f"{path}: cannot decode the image ({channel} of sample {token}): {err}") from None
 
+    def class_frequencies(self, num_classes: int, every: int = 4, visibility: str = "mask_camera") -> np.ndarray:
+        """(num_classes,) voxel counts per class over every ``every``-th keyframe the clips cover, at the
+        returned grid, counting only voxels of ``visibility`` ("mask_camera", "mask_lidar" or "ignore"), as the
+        loss does. Reads labels only (no images): the input of ``losses.enet_class_weights``."""
+        if visibility not in ("ignore", "mask_camera", "mask_lidar"):
+            raise ValueError(f"visibility must be 'ignore', 'mask_camera' or 'mask_lidar', got {visibility!r}")
+        frames = sorted({int(f) for s in self.clips for f in range(s, s + self.T + self.L)})[::max(every, 1)]
+        counts = np.zeros(num_classes, np.int64)
+        for f in frames:
+            labels = self._occupancy(f)
+            sem = labels.semantics if visibility == "ignore" else labels.semantics[getattr(labels, visibility)]
+            counts += np.bincount(sem.ravel().astype(np.int64), minlength=num_classes)[:num_classes]
+        return counts
+
     def _occupancy(self, f: int) -> OccLabels:
         sample = self.index.samples[f]
         if not sample["occ"]:

@@ -102,6 +102,8 @@ def _prepare_run_dir(run: Path, cfg: RunConfig) -> bool | None:
     stored = run / "config.yaml"
     if stored.is_file():
         differs = diff_keys(from_yaml(stored.read_text()), cfg)
+        if cfg.model.loss.class_weighting != "none" and cfg.model.loss.class_weights is None:
+            differs = [k for k in differs if k != "model.loss.class_weights"]  # the run derived them from data
         if differs:
             raise ConfigError(f"{run} holds a run of another configuration (differs in {', '.join(differs)}): "
                               f"remove it or choose another --out")

@@ -19,6 +19,7 @@ from typing import Literal
 from driveworld.classes import NUM_OCC_CLASSES
 from driveworld.losses import LossConfig
 from driveworld.models.backbone import ResNetBackbone, load_backbone_weights
+from driveworld.models.bev_net import BEVResNet
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.memory import VelocityHead
@@ -46,6 +47,8 @@ class EncoderConfig:
     sca_points: int = 4  # sampling points per reference point
     sca_layers: int = 1
     sca_chunk_cameras: int = 0  # BEVFormer maps sampled at a time (0: all; 1 under activation checkpointing)
+    bev_blocks: int = 2  # residual blocks per level of the BEV encoder after the view transform (0: none)
+    bev_levels: int = 3  # its resolution levels (models.bev_net)
 
 
 @dataclass
@@ -123,7 +126,8 @@ def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
     else:
         view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers,
                                      cfg.sca_chunk_cameras)
-    return BEVEncoder(backbone, neck, view, cfg.stride)
+    bev_net = BEVResNet(cfg.channels, cfg.bev_blocks, cfg.bev_levels) if cfg.bev_blocks else None
+    return BEVEncoder(backbone, neck, view, cfg.stride, bev_net=bev_net)
 
 
 def _build_prompt(cfg: WorldModelConfig) -> TaskPrompt | None:
@@ -179,10 +183,14 @@ def debug() -> WorldModelConfig:
 
 
 def cpu() -> WorldModelConfig:
-    """README demo on 2 cores: 6 cameras of 64 x 176, ResNet-18, BEV 50 x 50, occupancy 100 x 100 x 8."""
+    """README demo on 2 cores: 6 cameras of 64 x 176, ResNet-18, BEV 50 x 50, occupancy 100 x 100 x 8.
+
+    The BEV encoder (``models.bev_net``) and ENet class weights are what let the encoder fit occupancy beyond
+    the label prior (docs/results/pretrain.md)."""
     return WorldModelConfig(
         encoder=EncoderConfig(depth=18, channels=64, stride=16),
         mssm=MSSMConfig(embed_dim=512, hidden_dim=256, state_dim=64),
+        loss=LossConfig(class_weighting="enet"),
     )
 
 
@@ -193,7 +201,7 @@ def paper() -> WorldModelConfig:
     return WorldModelConfig(
         image_size=(900, 1600), grid=BEVGrid(nx=200, ny=200), occ_size=(200, 200, 16),
         encoder=EncoderConfig(depth=101, dcn=True, channels=256, stride=16, view_transform="bevformer",
-                              sca_heights=4, sca_points=8),
+                              sca_heights=4, sca_points=8, bev_blocks=0),  # BEVFormer: no BEV ResNet
         mssm=MSSMConfig(embed_dim=512, hidden_dim=512, state_dim=64, memory_size=8, num_objects=32),
         decoder=DecoderConfig(channels=128, upsamples=4, occ_channels=16, policy_hidden=256),
     )

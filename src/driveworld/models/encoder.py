@@ -1,4 +1,5 @@
-"""BEV representation model b_t ~ q(b_t | o_t) (supplementary Eq. 4): backbone -> neck -> view transform.
+"""BEV representation model b_t ~ q(b_t | o_t) (supplementary Eq. 4): backbone -> neck -> view transform
+-> BEV encoder (``models.bev_net``, optional).
 
 This is the part of DriveWorld that pre-training produces for the downstream tasks (paper Sec. 3.5).
 """
@@ -19,6 +20,7 @@ class BEVEncoder(nn.Module):
         neck: that list -> (B * N, C, H / stride, W / stride).
         view_transform: (B, N, C, h, w) features, feature-scale intrinsics, cam2ego -> (B, C, Y, X).
         stride: the neck's output stride, used to scale the intrinsics.
+        bev_net: (B, C, Y, X) -> (B, C, Y, X) after the view transform, or None.
         activation_checkpointing: recompute the view transform in backward (LSS: depth net and pooling;
             BEVFormer: sampled one camera map at a time). ``train.activation_checkpointing`` turns it on together
             with the backbone's blocks (``train.loop.checkpoint_backbone_blocks``), so one switch covers the
@@ -29,11 +31,12 @@ class BEVEncoder(nn.Module):
     """
 
     def __init__(self, backbone: nn.Module, neck: nn.Module, view_transform: nn.Module, stride: int,
-                 activation_checkpointing: bool = False) -> None:
+                 activation_checkpointing: bool = False, bev_net: nn.Module | None = None) -> None:
         super().__init__()
         self.backbone = backbone
         self.neck = neck
         self.view_transform = view_transform
+        self.bev_net = bev_net
         self.stride = stride
         self.activation_checkpointing = activation_checkpointing
 
@@ -47,5 +50,7 @@ class BEVEncoder(nn.Module):
         feats = feats.view(b, n, *feats.shape[1:])
         k = scale_intrinsics(intrinsics, self.stride)
         if isinstance(self.view_transform, LiftSplatShoot | SpatialCrossAttention) and self.checkpointing():
-            return self.view_transform(feats, k, cam2ego, checkpointing=True)
-        return self.view_transform(feats, k, cam2ego)
+            bev = self.view_transform(feats, k, cam2ego, checkpointing=True)
+        else:
+            bev = self.view_transform(feats, k, cam2ego)
+        return bev if self.bev_net is None else self.bev_net(bev)
