@@ -239,7 +239,7 @@ def export_encoder(ckpt: str | Path, out: str | Path) -> dict:
     out: the .safetensors to write; the JSON sidecar goes next to it (``.json``). Keys ``encoder.backbone.*``
     become ``backbone.*`` -- torchvision ResNet names under a ``backbone.`` group, so stripping that prefix
     gives a state dict ``models.backbone.load_backbone_weights`` and torchvision accept -- and likewise
-    ``neck.*``, ``view_transform.*``, ``prompt.*``. Returns the sidecar.
+    ``neck.*``, ``view_transform.*``, ``bev_net.*``, ``prompt.*``. Returns the sidecar.
     """
     src, out = Path(ckpt), Path(out)
     stem = src.with_name(src.name.split(".")[0])

@@ -113,7 +113,7 @@ def test_export_encoder_uses_torchvision_names(trained, tmp_path):
     _, model, out = trained
     sidecar = export_encoder(out, tmp_path / "encoder.safetensors")
     weights = load_file(tmp_path / "encoder.safetensors")
-    assert set(sidecar["groups"]) == {"backbone", "neck", "view_transform"}  # FAST: no task prompt
+    assert set(sidecar["groups"]) == {"backbone", "neck", "view_transform", "bev_net"}  # FAST: no task prompt
     assert sidecar["step"] == 3 and sidecar["backbone"] == {"depth": 18, "base_width": 16, "dcn": False}
     assert json.loads((tmp_path / "encoder.json").read_text()) == sidecar
     backbone = {k.removeprefix("backbone."): v for k, v in weights.items() if k.startswith("backbone.")}

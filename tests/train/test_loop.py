@@ -140,7 +140,7 @@ def test_abort_after_max_bad_steps(tmp_path):
 def test_activation_checkpointing_and_bf16(tmp_path, clips):
     cfg = debug_config("train.steps=2", "train.ckpt_every=0")
     model = build_model(cfg)
-    assert checkpoint_backbone_blocks(model) == 8  # ResNet-18: 2 blocks x 4 stages
+    assert checkpoint_backbone_blocks(model) == 8 + 6  # ResNet-18: 2 blocks x 4 stages; BEV encoder: 2 x 3 levels
     train(model, clips, default_collate, cfg, tmp_path / "ckpt")
     train(build_model(cfg), clips, default_collate, cfg, tmp_path / "plain")
     assert [r["loss"] for r in read_metrics(tmp_path / "ckpt")] == [r["loss"] for r in read_metrics(tmp_path / "plain")]

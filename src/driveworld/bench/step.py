@@ -38,6 +38,7 @@ CATEGORIES: dict[str, tuple[str, ...]] = {
     "backbone": ("encoder.backbone",),
     "neck": ("encoder.neck",),
     "view_transform": ("encoder.view_transform",),
+    "bev_net": ("encoder.bev_net",),
     "mssm": ("mssm", "velocity_head", "ssp"),
     "decoders": ("state_decoder", "occupancy_head", "policy"),
     "prompts": ("prompt",),

@@ -333,7 +333,7 @@ def load_pretrained(model: DownstreamModel, path: str | Path) -> LoadReport:
 
     Accepted files: a DriveWorld state dict (``encoder.*``, ``prompt.*``, ``mssm.*``, decoders ...), the
     single-frame occupancy baseline's (``encoder.*``, ``occupancy_head.*``, ``prompt.*``), or an exported
-    encoder (a bare ``BEVEncoder`` state dict: ``backbone.*``, ``neck.*``, ``view_transform.*``). Only
+    encoder (a bare ``BEVEncoder`` state dict: ``backbone.*``, ``neck.*``, ``view_transform.*``, ``bev_net.*``). Only
     ``encoder.*`` and ``prompt.*`` tensors transfer; the world model's own decoders are reported as unexpected
     and the heads as missing. Loaded / missing / unexpected names are logged and returned. A transferable
     tensor of another shape (a checkpoint of another preset) raises ValueError.

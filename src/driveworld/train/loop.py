@@ -87,7 +87,7 @@ def checkpoint_backbone_blocks(model: nn.Module) -> int:
     bulk of the memory at 6 x T images of 900 x 1600). The forward is replaced per instance, so state-dict
     keys do not change. BatchNorm running statistics see each batch twice (forward and recomputation), as
     with mmcv's ``with_cp``. Every module with an ``activation_checkpointing`` switch (``BEVEncoder``: its view
-    transform) gets it turned on. Returns the number of blocks."""
+    transform) gets it turned on. Returns the number of blocks (the backbone's and the BEV encoder's)."""
     blocks = [m for m in model.modules() if isinstance(m, BasicBlock | Bottleneck)]
     for block in blocks:
         block.forward = functools.partial(checkpoint, block.forward, use_reentrant=False)
