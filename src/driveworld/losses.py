@@ -45,8 +45,9 @@ class LossConfig:
         ENet's 1 / ln(1.02 + f_c) (Paszke et al. 2016), scaled so that their mean over the label distribution
         is 1 and the occupancy term keeps its weight in Eq. 3. Occupancy is ~85 % free and a car is 0.04 % of
         the visible voxels of our world, so unweighted CE settles on the label prior (docs/results/pretrain.md:
-        mIoU 0.083 against the prior's 0.087 when fitting 8 clips; 0.134 with these weights). Occupancy
-        networks weight their CE the same way (SurroundOcc, Occ3D's baselines). "none": unweighted CE.
+        the `cpu` encoder fitting 8 clips scores mIoU 0.083 against the prior's 0.087, and 0.186 with these
+        weights). Occupancy networks weight their CE the same way (SurroundOcc, Occ3D's baselines). "none":
+        unweighted CE.
     """
 
     kl: float = 1.0
