@@ -143,8 +143,8 @@ def _debug() -> RunConfig:
 
 
 def _cpu() -> RunConfig:
-    """The README demo on 2 cores: 0.7 s a step with bf16, 0.85 s with fp32 (2 Xeon cores with AMX), so
-    1000 steps take 12-15 minutes."""
+    """The README demo on 2 cores: 1.3-1.6 s a step with bf16 or fp32 (2 Xeon cores with AMX; docs/benchmarks.md,
+    with the BEV encoder); 1000 training steps with data loading and evaluation took about 30 minutes."""
     return RunConfig(model=preset("cpu"), data=DataConfig(num_workers=1),
                      train=TrainConfig(steps=1000, lr=5e-4, warmup_steps=50, log_every=10, ckpt_every=250,
                                        eval_every=500, eval_clips=32))
