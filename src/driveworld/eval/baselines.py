@@ -12,12 +12,22 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterable
 
 import torch
 
 from driveworld import keys
 from driveworld.classes import FREE, NUM_OCC_CLASSES
 from driveworld.eval.occupancy3d import OccupancyMetrics
+
+
+def per_voxel_majority(labels: Iterable[torch.Tensor]) -> torch.Tensor:
+    """The label prior: per voxel, the class most frequent over ``labels``, each (..., X, Y, Z) class ids
+    (leading dims, such as frames, are counted too) -> (X, Y, Z)."""
+    counts = sum(torch.nn.functional.one_hot(occ.long(), NUM_OCC_CLASSES).reshape(-1, *occ.shape[-3:],
+                                                                              NUM_OCC_CLASSES).sum(0)
+                 for occ in labels)
+    return counts.argmax(-1)
 
 
 def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, split: str = "val",
@@ -34,9 +44,7 @@ def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, s
                            occ_size=d.occ_size, split=split)
 
     train, val = clips("train"), clips(split)
-    counts = sum(torch.nn.functional.one_hot(train[i][keys.OCC].long(), NUM_OCC_CLASSES).sum(0)
-                 for i in range(0, len(train), train_every))
-    majority = counts.argmax(-1)
+    majority = per_voxel_majority(train[i][keys.OCC] for i in range(0, len(train), train_every))
     n = len(val) if max_clips == 0 else min(max_clips, len(val))
     out: dict[str, float] = {"val_clips": float(n)}
     t = d.observe_steps

@@ -24,6 +24,7 @@ import torch
 from driveworld import keys
 from driveworld.classes import NUM_OCC_CLASSES
 from driveworld.config import apply_overrides, run_preset
+from driveworld.eval.baselines import per_voxel_majority
 from driveworld.eval.occupancy3d import OccupancyMetrics
 from driveworld.train.checkpoint import atomic_write_json
 
@@ -44,8 +45,7 @@ def prior_scores(dataset) -> dict[str, float]:
         clip = dataset[i]
         t = clip[keys.IMAGES].shape[0] - 1
         frames.append((clip[keys.OCC][t], clip[keys.OCC_MASK_CAMERA][t]))
-    counts = sum(torch.nn.functional.one_hot(occ.long(), NUM_OCC_CLASSES) for occ, _ in frames)
-    majority = counts.argmax(-1)
+    majority = per_voxel_majority(occ for occ, _ in frames)
     metric = OccupancyMetrics(NUM_OCC_CLASSES)
     for occ, mask in frames:
         metric.update(majority[None], occ[None], mask[None])
