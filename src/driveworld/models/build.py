@@ -86,6 +86,9 @@ class WorldModelConfig:
     num_classes: int = NUM_OCC_CLASSES
     latent: Literal["mssm", "rssm"] = "mssm"
     ssp: bool = True
+    # Warp SSP's random frame b' into each decoded frame with the ego poses (training only). The paper
+    # (Sec. 3.1) opts not to warp; this is an opt-in deviation, see docs/results/pretrain.md.
+    ssp_warp: bool = False
     dmb: bool = True
     mln: bool = True
     task_prompt: bool = True
@@ -101,6 +104,8 @@ class WorldModelConfig:
         if self.latent == "rssm" and (self.ssp or self.dmb or self.mln):
             raise ValueError("latent='rssm' is the 1D-latent baseline of Tab. 1 (row 2): also set ssp=False, "
                              "dmb=False, mln=False")
+        if self.ssp_warp and not self.ssp:
+            raise ValueError("ssp_warp warps Static Scene Propagation's b': it needs ssp=True")
         if self.encoder.view_transform not in ("lss", "bevformer"):
             raise ValueError(f"encoder.view_transform must be 'lss' or 'bevformer', "
                              f"got {self.encoder.view_transform!r}")
@@ -157,7 +162,7 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
         grid=cfg.grid,
         loss=cfg.loss,
-        ssp=StaticScenePropagation(c) if cfg.ssp else None,
+        ssp=StaticScenePropagation(c, warp=cfg.ssp_warp) if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         prompt=_build_prompt(cfg),
         seed=cfg.seed,

@@ -65,11 +65,13 @@ class StaticScenePropagation(nn.Module):
 
     ``forward``: b' (B, C, Y, X) -> b^ (B, C, Y, X). ``combine``: state BEV m(h~, s) and b^, both
     (B, C, Y, X) -> (B, C, Y, X), concatenated channel-wise and mixed by a 1x1 conv so that the occupancy
-    decoder reads C channels whether SSP is on or off. No warping between frames, as in the paper.
+    decoder reads C channels whether SSP is on or off. No warping between frames, as in the paper, unless
+    ``warp`` (a flag the world model reads: it resamples b^ into each decoded frame's ego frame in training).
     """
 
-    def __init__(self, channels: int) -> None:
+    def __init__(self, channels: int, warp: bool = False) -> None:
         super().__init__()
+        self.warp = warp
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

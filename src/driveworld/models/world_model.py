@@ -11,8 +11,9 @@ Clip path (``predict`` / ``forward``), for a batch laid out as in ``driveworld.k
 The policy's action enters the next prior detached: the policy learns from the action L1 only. Static Scene
 Propagation reads one random observed frame per clip in training (drawn from ``frame_generator``); in eval it
 reads the latest observed frame, so predictions are causal and ``observe_stream`` (one frame at a time)
-reproduces the clip path. Task prompts "occupancy_current" / "occupancy_future" condition the decoder BEV of
-observed / imagined frames.
+reproduces the clip path. ``model.ssp_warp`` (off by default, as the paper) warps the training frame's b^ into
+each decoded frame with the ego poses. Task prompts "occupancy_current" / "occupancy_future" condition the
+decoder BEV of observed / imagined frames.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from driveworld import keys
 from driveworld.losses import LossConfig, world_model_loss
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
+from driveworld.models.heads.common import warp_bev
 from driveworld.models.memory import VelocityHead
 from driveworld.models.mssm import KEYFRAME_INTERVAL_S, MSSM, Gaussian, StaticScenePropagation
 from driveworld.models.prompt import TaskPrompt
@@ -115,17 +117,32 @@ class DriveWorld(nn.Module):
         logits = logits.view(b, f, *logits.shape[1:])
         return logits, None if flow is None else flow.view(b, f, *flow.shape[1:])
 
-    def _static(self, bev: torch.Tensor, total: int) -> torch.Tensor | None:
-        """b^ for every frame of a clip: bev (B, T, C, Y, X) -> (B, T + L, C, Y, X)."""
+    def _static(self, bev: torch.Tensor, total: int, ego2global: torch.Tensor | None = None) -> torch.Tensor | None:
+        """b^ for every frame of a clip: bev (B, T, C, Y, X) -> (B, T + L, C, Y, X).
+
+        With ``ssp.warp`` (a deviation from Sec. 3.1, which opts not to warp), the random frame's b^ is
+        resampled into the ego frame of the observed frame each decoded frame is aligned with in eval (its
+        own, or the latest observed one for imagined frames), using ego2global (B, T + L, 4, 4) of the
+        observed frames only. Eval is unchanged: it reads each frame's own BEV, for which the warp is the
+        identity."""
         if self.ssp is None:
             return None
         b, t = bev.shape[:2]
-        if self.training:
-            pick = torch.randint(0, t, (b,), generator=self.frame_generator).to(bev.device)
-            static = self.ssp(bev[torch.arange(b, device=bev.device), pick])
-            return static[:, None].expand(-1, total, -1, -1, -1)
-        static = self.ssp(bev.flatten(0, 1)).view(bev.shape)
         latest = torch.arange(total, device=bev.device).clamp(max=t - 1)
+        if self.training:
+            rows = torch.arange(b, device=bev.device)
+            pick = torch.randint(0, t, (b,), generator=self.frame_generator).to(bev.device)
+            static = self.ssp(bev[rows, pick])
+            if not self.ssp.warp:
+                return static[:, None].expand(-1, total, -1, -1, -1)
+            if ego2global is None:
+                raise ValueError(f"model.ssp_warp needs the batch's {keys.EGO2GLOBAL!r} poses")
+            poses = ego2global[:, :t].double()
+            dst2src = (torch.linalg.inv(poses[rows, pick])[:, None] @ poses).float()  # (B, T, 4, 4)
+            warped = warp_bev(static[:, None].expand(-1, t, -1, -1, -1).flatten(0, 1), dst2src.flatten(0, 1),
+                              self.grid).view(b, t, *static.shape[1:])
+            return warped[:, latest]
+        static = self.ssp(bev.flatten(0, 1)).view(bev.shape)
         return static[:, latest]
 
     @staticmethod
@@ -161,7 +178,7 @@ class DriveWorld(nn.Module):
             state, out = self._imagine(dts[i], state)
             steps.append(out)
         features = torch.stack([s["features"] for s in steps], 1)
-        logits, flow = self._decode(features, self._static(bev, total), t)
+        logits, flow = self._decode(features, self._static(bev, total, batch.get(keys.EGO2GLOBAL)), t)
         outputs = {
             "occupancy": logits,
             "flow": flow,

@@ -1,0 +1,84 @@
+"""``model.ssp_warp``: Static Scene Propagation's b^ resampled into each decoded frame with the ego poses."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from driveworld import keys
+from driveworld.models.build import build_world_model
+from driveworld.models.heads.common import warp_bev
+from driveworld.models.view_transform import BEVGrid
+
+
+def _pose(x: float = 0.0, y: float = 0.0, yaw: float = 0.0) -> torch.Tensor:
+    c, s = math.cos(yaw), math.sin(yaw)
+    p = torch.eye(4)
+    p[:2, :2] = torch.tensor([[c, -s], [s, c]])
+    p[:2, 3] = torch.tensor([x, y])
+    return p
+
+
+def test_warp_bev_identity_shift_and_rotation():
+    grid = BEVGrid(x_range=(-4.0, 4.0), y_range=(-4.0, 4.0), nx=8, ny=8)
+    features = torch.randn(2, 3, 8, 8)
+    torch.testing.assert_close(warp_bev(features, torch.eye(4).expand(2, 4, 4), grid), features)
+    # the destination ego sits one cell (1 m) ahead of the source: destination cell ix is source cell ix + 1
+    shifted = warp_bev(features, _pose(x=1.0)[None].expand(2, 4, 4), grid)
+    torch.testing.assert_close(shifted[..., :-1], features[..., 1:])
+    assert shifted[..., -1].abs().max() == 0  # off the source grid: zeros
+    # a quarter turn of the destination frame: destination (x, y) is source (-y, x)
+    turned = warp_bev(features, _pose(yaw=math.pi / 2)[None].expand(2, 4, 4), grid)
+    # destination cell (iy, ix) reads source x = -y -> ix_src = 7 - iy, source y = x -> iy_src = ix
+    expected = features.flip(-1).transpose(-1, -2)
+    torch.testing.assert_close(turned, expected, atol=1e-5, rtol=0)
+
+
+def _pair(cfg):
+    torch.manual_seed(0)
+    plain = build_world_model(cfg)
+    warped = build_world_model(dataclasses.replace(cfg, ssp_warp=True))
+    warped.load_state_dict(plain.state_dict())
+    return plain, warped
+
+
+def _moving(batch: dict, metres_per_frame: float) -> dict:
+    total = batch[keys.EGO2GLOBAL].shape[1]
+    poses = torch.stack([_pose(x=metres_per_frame * i, yaw=0.1 * i) for i in range(total)]).double()
+    return dict(batch, **{keys.EGO2GLOBAL: poses.expand(batch[keys.EGO2GLOBAL].shape[0], -1, -1, -1)})
+
+
+def _occupancy(model, batch: dict) -> torch.Tensor:
+    torch.manual_seed(1)  # the same latent samples for both models
+    return model.predict(batch)["occupancy"]
+
+
+def test_world_model_warp_only_changes_training_with_ego_motion(debug_cfg, synthetic_batch):
+    plain, warped = _pair(debug_cfg)
+    batch = synthetic_batch(debug_cfg, batch_size=2)
+    # standing still, the warp is the identity: the same training outputs for the same SSP frame draw
+    plain.train()
+    warped.train()
+    torch.testing.assert_close(_occupancy(warped, batch), _occupancy(plain, batch))
+    moving = _moving(batch, metres_per_frame=3.0)
+    assert not torch.allclose(_occupancy(warped, moving), _occupancy(plain, moving))
+    # eval reads each frame's own BEV, so the warp changes nothing there
+    plain.eval()
+    warped.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(_occupancy(warped, moving), _occupancy(plain, moving))
+    warped.train()
+    loss, _ = warped(moving)
+    loss.backward()
+    assert torch.isfinite(loss) and warped.ssp.z[0].weight.grad.abs().sum() > 0
+
+
+def test_warp_needs_poses_and_ssp(debug_cfg, synthetic_batch):
+    _, warped = _pair(debug_cfg)
+    batch = synthetic_batch(debug_cfg)
+    del batch[keys.EGO2GLOBAL]
+    with pytest.raises(ValueError, match=keys.EGO2GLOBAL):
+        warped.train().predict(batch)
+    with pytest.raises(ValueError, match="ssp_warp"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_warp=True)
