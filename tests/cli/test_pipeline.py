@@ -65,3 +65,23 @@ def test_occupancy_baselines_score_free_as_zero(index):
     scores = occupancy_baselines(str(index), preset="debug", train_every=3, split="train")
     assert scores["all_free_occ_iou_t0"] == 0.0
     assert 0.0 < scores["majority_occ_iou_t0"] <= 1.0 and "majority_occ_miou_t+1" in scores
+
+
+def test_score_run_puts_a_run_next_to_the_prior_on_the_same_clips(index, tmp_path, capsys):
+    from driveworld.eval.baselines import occupancy_baselines
+    from driveworld.experiment import diagnose
+
+    run = tmp_path / "pre"
+    assert main(["pretrain", "--preset", "debug", "--data", str(index), "--out", str(run), "--steps", "2",
+                 "--set", "train.eval_clips=1"]) == 0
+    result = diagnose.score_split(run, str(index), "train", every=2)
+    every_clip = occupancy_baselines(str(index), preset="debug", split="train")
+    every_other = occupancy_baselines(str(index), preset="debug", split="train", every=2)
+    assert result["clips"] == every_other["val_clips"] == -(-every_clip["val_clips"] // 2)
+    assert result["prior_occ_miou_t0"] == every_other["majority_occ_miou_t0"]
+    assert 0.0 <= result["occ_miou_t0"] <= 1.0 and "occ_miou_t+1" in result and "prior_occ_iou_t+1" in result
+    capsys.readouterr()
+    assert diagnose.main([str(index), "--score-run", str(run), "--split", "train", "--every", "2"]) == 0
+    assert json.loads(capsys.readouterr().out)["clips"] == result["clips"]
+    with pytest.raises(ValueError, match="every"):
+        diagnose.score_split(run, str(index), "train", every=0)

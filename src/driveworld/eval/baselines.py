@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Iterable
+from typing import Any
 
 import torch
 
@@ -31,13 +32,14 @@ def per_voxel_majority(labels: Iterable[torch.Tensor]) -> torch.Tensor:
 
 
 def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, split: str = "val",
-                        max_clips: int = 0) -> dict[str, float]:
+                        max_clips: int = 0, every: int = 1, data: Any = None) -> dict[str, float]:
     """Scores of both baselines on the first ``max_clips`` clips (0: all) of ``split``, as
-    ``pretrain.OccupancyEvaluator`` scores a model (``train_every``: use every k-th train clip for the prior)."""
+    ``pretrain.OccupancyEvaluator`` scores a model (``train_every``: use every k-th train clip for the prior;
+    ``every``: score every k-th clip of ``split`` only; ``data``: a run's ``DataConfig`` instead of the preset's)."""
     from driveworld.config import run_preset
     from driveworld.data.dataset import ClipDataset
 
-    d = run_preset(preset).data
+    d = data if data is not None else run_preset(preset).data
 
     def clips(split: str) -> ClipDataset:
         return ClipDataset(index, T=d.observe_steps, L=d.imagine_steps, image_size=d.image_size,
@@ -46,11 +48,12 @@ def occupancy_baselines(index: str, preset: str = "cpu", train_every: int = 4, s
     train, val = clips("train"), clips(split)
     majority = per_voxel_majority(train[i][keys.OCC] for i in range(0, len(train), train_every))
     n = len(val) if max_clips == 0 else min(max_clips, len(val))
-    out: dict[str, float] = {"val_clips": float(n)}
+    scored = range(0, n, every)
+    out: dict[str, float] = {"val_clips": float(len(scored))}
     t = d.observe_steps
     for name, predict in (("all_free", lambda g: torch.full_like(g, FREE)), ("majority", majority.expand_as)):
         per: dict[int, OccupancyMetrics] = {}
-        for i in range(n):
+        for i in scored:
             clip = val[i]
             for f in range(t - 1, clip[keys.OCC].shape[0]):
                 gt = clip[keys.OCC][f][None]

@@ -10,6 +10,13 @@ apart) on one clip from each of ``--clips`` scenes, without augmentation, and sc
 prior fitted to those very clips cannot be exact for all of them (the scenes differ), so a model far above it
 has read the images; a model at the prior has not. ``probe`` then measures how much the fitted model's output
 depends on the images at all (``--probe-only`` for a run fitted before).
+
+A model that fits but scores near the prior on val has a generalisation gap. ``--score-run RUN --split train``
+measures it: the run's latest checkpoint and the label prior (fitted on every 4th train clip, as
+``eval.baselines``), both scored on every ``--every``-th clip of the split, without augmentation:
+
+    python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --score-run runs/pre \
+        --split train --every 4
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import torch
 from driveworld import keys
 from driveworld.classes import NUM_OCC_CLASSES
 from driveworld.config import apply_overrides, run_preset
-from driveworld.eval.baselines import per_voxel_majority
+from driveworld.eval.baselines import occupancy_baselines, per_voxel_majority
 from driveworld.eval.occupancy3d import OccupancyMetrics
 from driveworld.train.checkpoint import atomic_write_json
 
@@ -81,6 +88,32 @@ def probe(run: str | Path, n_clips: int) -> dict[str, float]:
             "pred_changes_without_images": float((blind["occupancy"][:, t].argmax(1) != pred).float().mean())}
 
 
+def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict[str, float]:
+    """A pre-training run's occupancy scores on every ``every``-th clip of ``split`` (no augmentation), next to
+    the per-voxel majority prior's on the same clips (``prior_`` keys)."""
+    from driveworld.config import load_config
+    from driveworld.data.collate import collate_clips
+    from driveworld.pretrain import OccupancyEvaluator, build_model, default_dataset_factory
+    from driveworld.train.checkpoint import load_checkpoint, load_weights
+    from driveworld.train.numerics import resolve_amp
+
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    run = Path(run)
+    cfg = apply_overrides(load_config(run / "config.yaml"), [f"data.root={index}", "data.augment=false"])
+    model = build_model(cfg)
+    model.load_state_dict(load_weights(load_checkpoint(run).path))
+    dataset = default_dataset_factory(cfg, split)
+    dataset.clips = dataset.clips[::every]
+    device = torch.device("cpu")
+    model.eval()  # as the training loop evaluates: running BN statistics, posterior means, the latest frame's SSP
+    with torch.no_grad():
+        scores = OccupancyEvaluator(dataset, collate_clips, device, 1, 0, resolve_amp(cfg.train.amp, device))(model)
+    prior = occupancy_baselines(index, split=split, every=every, train_every=4, data=cfg.data)
+    return {"split": split, "clips": len(dataset), **{k: v for k, v in scores.items() if k.startswith("occ_")},
+            **{f"prior_{k[len('majority_'):]}": v for k, v in prior.items() if k.startswith("majority_")}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from driveworld.pretrain import default_dataset_factory, run_pretrain
 
@@ -89,10 +122,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--clips", type=int, default=6, help="one clip from each of this many train scenes")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--preset", default="cpu")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", help="the fit's run directory (required unless --score-run)")
     p.add_argument("--set", nargs="*", default=[], help="further config overrides")
     p.add_argument("--probe-only", action="store_true", help="train nothing: probe the fitted run in --out")
+    p.add_argument("--score-run", help="train nothing: score this pre-training run and the prior on --split")
+    p.add_argument("--split", default="train", choices=("train", "val"))
+    p.add_argument("--every", type=int, default=1, help="with --score-run: every k-th clip of the split")
     args = p.parse_args(argv)
+    if args.score_run:
+        result = score_split(args.score_run, args.index, args.split, args.every)
+        print(json.dumps({k: v for k, v in result.items() if "IoU_" not in k}, indent=1))
+        return 0
+    if not args.out:
+        p.error("--out is required unless --score-run is given")
     if args.probe_only:
         print(json.dumps(probe(args.out, args.clips), indent=1))
         return 0
