@@ -44,6 +44,9 @@ class DataConfig:
     """
 
     root: str = ""  # a nuScenes-format root, or an index written by `driveworld prepare`
+    # more roots / indices whose "train" clips join the training set (validation stays ``root``'s); same
+    # window, occupancy grid and cameras as ``root`` (``data.dataset.ClipConcat``)
+    extra_train: tuple[str, ...] = ()
     observe_steps: int | None = None
     imagine_steps: int | None = None
     image_size: tuple[int, int] | None = None

@@ -61,27 +61,39 @@ DatasetFactory = Callable[[RunConfig, str], Dataset]
 Collate = Callable[[list[dict]], dict]
 
 
-def default_dataset_factory(cfg: RunConfig, split: str) -> Dataset:
-    """The clips of ``split`` ("train" / "val") of the index ``cfg.data.root`` (a file written by `driveworld
-    prepare`, or a dataset root holding one as ``index.npz``), with the model's window and sizes."""
-    from driveworld.data.dataset import ClipDataset
-
-    d = cfg.data
-    index = Path(d.root)
+def _index_file(root: str) -> Path:
+    index = Path(root)
     if index.is_dir():
         if not (index / "index.npz").is_file():
             raise ConfigError(f"{index} holds no index.npz: build one with `driveworld prepare --dataroot {index} "
                               f"--out {index / 'index.npz'}` and pass it (or the root) as --data")
         index = index / "index.npz"
-    return ClipDataset(index, T=d.observe_steps, L=d.imagine_steps, stride=d.stride, image_size=d.image_size,
-                       occ_size=d.occ_size, augment=d.augment and split == "train", split=split, seed=cfg.train.seed)
+    return index
+
+
+def default_dataset_factory(cfg: RunConfig, split: str) -> Dataset:
+    """The clips of ``split`` ("train" / "val") of the index ``cfg.data.root`` (a file written by `driveworld
+    prepare`, or a dataset root holding one as ``index.npz``), with the model's window and sizes. For "train",
+    the train clips of every ``cfg.data.extra_train`` index follow, as one ``ClipConcat``."""
+    from driveworld.data.dataset import ClipConcat, ClipDataset
+
+    d = cfg.data
+
+    def clips(root: str, part: int) -> ClipDataset:  # each part its own augmentation seed
+        return ClipDataset(_index_file(root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
+                           image_size=d.image_size, occ_size=d.occ_size, augment=d.augment and split == "train",
+                           split=split, seed=rng.fold_seed(cfg.train.seed, "part", part) if part else cfg.train.seed)
+
+    if split != "train" or not d.extra_train:
+        return clips(d.root, 0)
+    return ClipConcat([clips(root, k) for k, root in enumerate((d.root, *d.extra_train))])
 
 
 def _takes_epoch_keys(dataset: Dataset) -> bool:
     # ClipDataset seeds augmentation from (epoch, index) keys. If its module was never imported, the dataset
     # cannot be one: no need to import the data pipeline to find out.
     module = sys.modules.get("driveworld.data.dataset")
-    return module is not None and isinstance(dataset, module.ClipDataset)
+    return module is not None and isinstance(dataset, module.ClipDataset | module.ClipConcat)
 
 
 def build_model(cfg: RunConfig) -> nn.Module:

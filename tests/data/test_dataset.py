@@ -232,3 +232,38 @@ def test_enet_class_weighting_derives_the_weights_from_the_training_labels(world
     assert with_class_weights(out, ds) is out  # weights already set (a resumed run's config.yaml): kept
     with pytest.raises(ConfigError, match="class_weights explicitly"):
         with_class_weights(cfg, [{}])
+
+
+def test_clip_concat_reads_its_parts_in_order_and_refuses_mismatched_clips(world):
+    from driveworld.data.dataset import ClipConcat
+
+    a = ClipDataset(world.nus_index, T=2, L=1, occ_size=(25, 25, 2))
+    b = ClipDataset(world.nus_index, T=2, L=1, occ_size=(25, 25, 2), stride=3)
+    both = ClipConcat([a, b])
+    assert len(both) == len(a) + len(b) and both.index is a.index
+    for key, part, j in ((0, a, 0), (len(a) - 1, a, len(a) - 1), (len(a), b, 0), ((2, len(a) + 1), b, 1)):
+        got, want = both[key], part[(key[0], j) if isinstance(key, tuple) else j]
+        assert got[keys.SAMPLE_TOKENS] == want[keys.SAMPLE_TOKENS]
+        torch.testing.assert_close(got[keys.IMAGES], want[keys.IMAGES])
+    with pytest.raises(IndexError):
+        both[len(both)]
+    assert both.class_frequencies(18, every=2).tolist() == (a.class_frequencies(18, every=2)
+                                                            + b.class_frequencies(18, every=2)).tolist()
+    with pytest.raises(DataError, match="window"):
+        ClipConcat([a, ClipDataset(world.nus_index, T=3, L=1, occ_size=(25, 25, 2))])
+    with pytest.raises(DataError, match="occupancy grid"):
+        ClipConcat([a, ClipDataset(world.nus_index, T=2, L=1, occ_size=(50, 50, 4))])
+
+
+def test_extra_train_indices_join_the_training_split_only(world):
+    from driveworld.config import apply_overrides, run_preset
+    from driveworld.data.dataset import ClipConcat
+    from driveworld.pretrain import default_dataset_factory
+
+    base = apply_overrides(run_preset("debug"), [f"data.root={world.nus_index}", "data.augment=false"])
+    more = apply_overrides(base, [f"data.extra_train=[{world.nus_index}]"])
+    single, double = default_dataset_factory(base, "train"), default_dataset_factory(more, "train")
+    assert isinstance(double, ClipConcat) and len(single) > 0 and len(double) == 2 * len(single)
+    with pytest.raises(DataError, match="split 'val'"):  # val stays the root's (this world has none)
+        default_dataset_factory(more, "val")
+    assert more.data.extra_train == (str(world.nus_index),)

@@ -310,3 +310,45 @@ class ClipDataset(Dataset):
         if location not in self._maps:  # built lazily per process: DataLoader workers each hold their own
             self._maps[location] = rasterizer(self.root, location, self.index.meta["maps"].get(location))
         return self._maps[location]
+
+
+class ClipConcat(Dataset):
+    """Several ``ClipDataset``s read as one, in order: a pre-training root plus the train splits of other
+    worlds or datasets (``data.extra_train``). Keys are those of ``ClipDataset`` (``i`` or ``(epoch, i)``).
+
+    The parts must agree on what a clip is: the window (T, L), the occupancy grid and the number of cameras;
+    a mismatch is a ``DataError`` naming both indices. ``index`` is the first part's (its dataroot, its grid).
+    """
+
+    def __init__(self, parts: list[ClipDataset]) -> None:
+        if not parts:
+            raise ValueError("ClipConcat needs at least one ClipDataset")
+        first = parts[0]
+        for part in parts[1:]:
+            for what, a, b in (("the window (T, L)", (first.T, first.L), (part.T, part.L)),
+                               ("the occupancy grid", first.grid, part.grid),
+                               ("the number of cameras", first.index.arrays["cam2ego"].shape[1],
+                                part.index.arrays["cam2ego"].shape[1])):
+                if a != b:
+                    raise DataError(f"{part.index.path} differs from {first.index.path} in {what}: {b} against "
+                                    f"{a}; clips of both cannot share a batch")
+        self.parts = parts
+        self.offsets = np.cumsum([0] + [len(p) for p in parts])
+
+    @property
+    def index(self) -> ClipIndex:
+        return self.parts[0].index
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        if not 0 <= i < len(self):
+            raise IndexError(f"clip {i} of {len(self)}")
+        k = int(np.searchsorted(self.offsets, i, side="right")) - 1
+        return self.parts[k][(epoch, i - int(self.offsets[k]))]
+
+    def class_frequencies(self, num_classes: int, every: int = 4, visibility: str = "mask_camera") -> np.ndarray:
+        """The parts' ``ClipDataset.class_frequencies``, summed."""
+        return sum(p.class_frequencies(num_classes, every, visibility) for p in self.parts)
