@@ -85,3 +85,8 @@ def test_score_run_puts_a_run_next_to_the_prior_on_the_same_clips(index, tmp_pat
     assert json.loads(capsys.readouterr().out)["clips"] == result["clips"]
     with pytest.raises(ValueError, match="every"):
         diagnose.score_split(run, str(index), "train", every=0)
+    # a run trained on more indices is scored on the given one alone
+    more = tmp_path / "more"
+    assert main(["pretrain", "--preset", "debug", "--data", str(index), "--out", str(more), "--steps", "1",
+                 "--set", "train.eval_clips=1", f"data.extra_train=[{index}]"]) == 0
+    assert diagnose.score_split(more, str(index), "train", every=2)["clips"] == result["clips"]

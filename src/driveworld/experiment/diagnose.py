@@ -100,7 +100,9 @@ def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
     run = Path(run)
-    cfg = apply_overrides(load_config(run / "config.yaml"), [f"data.root={index}", "data.augment=false"])
+    # only ``index``'s clips: a run trained with data.extra_train is scored on the given index alone
+    cfg = apply_overrides(load_config(run / "config.yaml"), [f"data.root={index}", "data.augment=false",
+                                                             "data.extra_train=[]"])
     model = build_model(cfg)
     model.load_state_dict(load_weights(load_checkpoint(run).path))
     dataset = default_dataset_factory(cfg, split)
@@ -141,6 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = apply_overrides(run_preset(args.preset), [
         f"data.root={args.index}", "objective=occ_single_frame", f"train.steps={args.steps}", "train.eval_every=0",
         "train.eval_clips=0", "data.augment=false", f"train.ckpt_every={args.steps}", *args.set])
+    if cfg.data.extra_train:
+        p.error("the fit uses clips of INDEX only: leave data.extra_train unset")
     chosen: list[int] = []
 
     def factory(c, split):  # the same clips for training and for scoring
