@@ -27,7 +27,7 @@ from driveworld.data import DataError
 from driveworld.data.collate import collate_clips
 from driveworld.downstream_eval import evaluate, markdown_tables
 from driveworld.models.downstream import TASKS, DownstreamModel, build_downstream
-from driveworld.pretrain import add_pretrain_arguments, open_run_dir, run_training_command
+from driveworld.pretrain import add_pretrain_arguments, index_file, open_run_dir, run_training_command
 from driveworld.train import rng
 from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, load_checkpoint
 from driveworld.train.distributed import barrier, init_distributed, shutdown
@@ -36,24 +36,16 @@ from driveworld.train.loop import to_device, train
 log = logging.getLogger(__name__)
 
 
-def _index_path(root: str) -> Path:
-    index = Path(root)
-    if index.is_dir():
-        if not (index / "index.npz").is_file():
-            raise ConfigError(f"{index} holds no index.npz: build one with `driveworld prepare --dataroot {index} "
-                              f"--out {index / 'index.npz'}`")
-        index = index / "index.npz"
-    return index
-
-
 def downstream_dataset(cfg: RunConfig, split: str) -> Dataset:
     """Clips of ``split`` with everything the heads need: boxes for T+L frames, BEV map rasters over the model's
     BEV grid, ego and agent futures; for "train", only the scenes kept by ``downstream.fraction``."""
     from driveworld.data.dataset import ClipDataset
 
     d, grid = cfg.data, cfg.model.grid
+    if d.extra_train:
+        raise ConfigError("data.extra_train adds pre-training data; fine-tuning reads --data's train split alone")
     map_size = cfg.downstream.map_size or (grid.ny, grid.nx)
-    dataset = ClipDataset(_index_path(d.root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
+    dataset = ClipDataset(index_file(d.root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
                           image_size=d.image_size, occ_size=d.occ_size, augment=False, split=split,
                           seed=cfg.train.seed, map_size=map_size,
                           map_range=(grid.x_range[0], grid.y_range[0], grid.x_range[1], grid.y_range[1]))

@@ -61,7 +61,8 @@ DatasetFactory = Callable[[RunConfig, str], Dataset]
 Collate = Callable[[list[dict]], dict]
 
 
-def _index_file(root: str) -> Path:
+def index_file(root: str) -> Path:
+    """The index at ``root``: the file itself, or the ``index.npz`` of a dataset root (else a ConfigError)."""
     index = Path(root)
     if index.is_dir():
         if not (index / "index.npz").is_file():
@@ -80,7 +81,7 @@ def default_dataset_factory(cfg: RunConfig, split: str) -> Dataset:
     d = cfg.data
 
     def clips(root: str, part: int) -> ClipDataset:  # each part its own augmentation seed
-        return ClipDataset(_index_file(root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
+        return ClipDataset(index_file(root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
                            image_size=d.image_size, occ_size=d.occ_size, augment=d.augment and split == "train",
                            split=split, seed=rng.fold_seed(cfg.train.seed, "part", part) if part else cfg.train.seed)
 

@@ -46,6 +46,9 @@ def test_finetune_rejects_unknown_tasks_and_bad_fraction(index, tmp_path, capsys
     assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "b"),
                  "--fraction", "1.5", "--steps", "1"]) == 2
     assert "fraction" in capsys.readouterr().err
+    assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "c"),
+                 "--steps", "1", "--set", f"data.extra_train=[{index}]"]) == 2
+    assert "extra_train" in capsys.readouterr().err
 
 
 def test_fifty_steps_on_the_tiny_world_lower_the_loss(index, tmp_path):
