@@ -60,20 +60,27 @@ def prior_scores(dataset) -> dict[str, float]:
     return {"prior_occ_miou_t0": scores["occ_miou"], "prior_occ_iou_t0": scores["occ_iou"]}
 
 
+def _load_run(run: Path, overrides: Sequence[str] = ()) -> tuple:
+    """A run's config (with ``overrides``) and its model at the latest complete checkpoint, in eval mode."""
+    from driveworld.config import load_config
+    from driveworld.pretrain import build_model
+    from driveworld.train.checkpoint import load_checkpoint, load_weights
+
+    cfg = apply_overrides(load_config(run / "config.yaml"), list(overrides))
+    model = build_model(cfg)
+    model.load_state_dict(load_weights(load_checkpoint(run).path))
+    return cfg, model.eval()
+
+
 def probe(run: str | Path, n_clips: int) -> dict[str, float]:
     """Does a fitted run's prediction depend on the images? On the run's chosen clips: the BEV features' std
     across clips and across cells, the share of current-frame voxels whose predicted class differs between the
     first two clips (and the same for the ground truth), and the share that changes when the images are zeroed."""
-    from driveworld.config import load_config
     from driveworld.data.collate import collate_clips
-    from driveworld.pretrain import build_model, default_dataset_factory
-    from driveworld.train.checkpoint import load_checkpoint, load_weights
+    from driveworld.pretrain import default_dataset_factory
 
     run = Path(run)
-    cfg = load_config(run / "config.yaml")
-    model = build_model(cfg)
-    model.load_state_dict(load_weights(load_checkpoint(run).path))
-    model.eval()
+    cfg, model = _load_run(run)
     dataset = default_dataset_factory(cfg, "train")
     dataset.clips = [dataset.clips[i] for i in one_clip_per_scene(dataset, n_clips)]
     batch = collate_clips([dataset[i] for i in range(len(dataset))])
@@ -91,24 +98,18 @@ def probe(run: str | Path, n_clips: int) -> dict[str, float]:
 def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict[str, float]:
     """A pre-training run's occupancy scores on every ``every``-th clip of ``split`` (no augmentation), next to
     the per-voxel majority prior's on the same clips (``prior_`` keys)."""
-    from driveworld.config import load_config
     from driveworld.data.collate import collate_clips
-    from driveworld.pretrain import OccupancyEvaluator, build_model, default_dataset_factory
-    from driveworld.train.checkpoint import load_checkpoint, load_weights
+    from driveworld.pretrain import OccupancyEvaluator, default_dataset_factory
     from driveworld.train.numerics import resolve_amp
 
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
-    run = Path(run)
-    # only ``index``'s clips: a run trained with data.extra_train is scored on the given index alone
-    cfg = apply_overrides(load_config(run / "config.yaml"), [f"data.root={index}", "data.augment=false",
-                                                             "data.extra_train=[]"])
-    model = build_model(cfg)
-    model.load_state_dict(load_weights(load_checkpoint(run).path))
+    # only ``index``'s clips: a run trained with data.extra_train is scored on the given index alone; eval mode
+    # as the training loop evaluates: running BN statistics, posterior means, the latest frame's SSP
+    cfg, model = _load_run(Path(run), [f"data.root={index}", "data.augment=false", "data.extra_train=[]"])
     dataset = default_dataset_factory(cfg, split)
     dataset.clips = dataset.clips[::every]
     device = torch.device("cpu")
-    model.eval()  # as the training loop evaluates: running BN statistics, posterior means, the latest frame's SSP
     with torch.no_grad():
         scores = OccupancyEvaluator(dataset, collate_clips, device, 1, 0, resolve_amp(cfg.train.amp, device))(model)
     prior = occupancy_baselines(index, split=split, every=every, train_every=4, data=cfg.data)
