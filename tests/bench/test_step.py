@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from driveworld.bench.cli import register
+from driveworld.bench.peak import autocast_peak, measure_peaks
 from driveworld.bench.step import count_flops, enable_checkpointing, make_step
 from driveworld.models.build import preset
 
@@ -37,6 +38,20 @@ def test_bench_json_has_the_contract_keys_with_finite_values(capsys):
     assert modules["backbone"]["forward_s"] > 0 and modules["backbone"]["backward_s"] > 0
     assert report["bev_pool"]["model_max_abs_diff"] < 1e-5
     assert report["targets"]["bev_pool_share"]["value"] == pytest.approx(report["bev_pool"]["model_share_of_step"])
+
+
+def test_a_bf16_autocast_step_is_measured_against_the_faster_precision():
+    # a CPU without native bf16: emulated bf16 matmuls at 1 GFLOP/s must not make the MFU of an autocast step 100x
+    emulated = {"fp32": {"peak": 100e9}, "bf16": {"peak": 1e9}}
+    assert autocast_peak(emulated, "bf16") == 100e9 and autocast_peak(emulated, "fp32") == 100e9
+    native = {"fp32": {"peak": 100e9}, "bf16": {"peak": 650e9}}
+    assert autocast_peak(native, "bf16") == 650e9 and autocast_peak(native, "fp32") == 100e9
+
+
+def test_a_bf16_only_bench_also_measures_the_fp32_peak():
+    peaks = measure_peaks(torch.device("cpu"), ("bf16",), quick=True)
+    assert set(peaks) == {"fp32", "bf16"}
+    assert all(p["peak"] == max(p["matmul"], p["conv"]) > 0 for p in peaks.values())
 
 
 def test_bad_options_exit_2_with_one_line(capsys):

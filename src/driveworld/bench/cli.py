@@ -28,7 +28,7 @@ import torch
 from driveworld.models.build import PRESETS, WorldModelConfig, preset
 
 from .compare import bench_pooling, compare_lss, compare_rssm, compare_sca, pooling_step_ab
-from .peak import DTYPES, default_device, machine, measure_peaks
+from .peak import DTYPES, autocast_peak, default_device, machine, measure_peaks
 from .step import Step, bench_step, pooling_inputs
 
 TARGETS = {"bf16_mfu": 0.40, "bev_pool_share": 0.05, "loader_ratio": 5.0}
@@ -134,8 +134,8 @@ def _run_dtype(cfg: WorldModelConfig, args: argparse.Namespace, device: torch.de
         raise BenchError(f"out of memory at {cfg.image_size} images, BEV {cfg.grid.ny}x{cfg.grid.nx} "
                          f"({str(err).splitlines()[0][-80:]}): scale down with --image-size / --bev") from None
     if "flops" in run:
-        run["peak_flops_per_s"] = peaks[dtype]["peak"]
-        run["mfu"] = run["achieved_flops_per_s"] / peaks[dtype]["peak"]
+        run["peak_flops_per_s"] = autocast_peak(peaks, dtype)
+        run["mfu"] = run["achieved_flops_per_s"] / run["peak_flops_per_s"]
     return run, step
 
 

@@ -2,7 +2,8 @@
 
 MFU here is achieved FLOP/s over the *measured* peak of the same process on the same device, not a datasheet
 number: on a shared 2-core VM the datasheet says nothing about the cycles we actually get. The peak of a dtype
-is the faster of a large square matmul and a ResNet-like 3x3 convolution, both in the layout the model uses.
+is the faster of a large square matmul and a ResNet-like 3x3 convolution, both in the layout the model uses; a
+bf16 (autocast) step is measured against the faster of the bf16 and fp32 peaks (``autocast_peak``).
 Training steps are reported as medians (with the minimum alongside); peaks as the fastest call.
 """
 
@@ -19,6 +20,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+
+from driveworld.train.numerics import native_bf16
 
 DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
@@ -86,6 +89,8 @@ def measure_peaks(device: torch.device, dtypes: tuple[str, ...] = ("fp32", "bf16
     the MFU it divides is conservative. ``quick`` uses small problems (tests, the debug preset): fast, but they
     under-estimate the peak.
     """
+    if "bf16" in dtypes and "fp32" not in dtypes:
+        dtypes = ("fp32", *dtypes)  # a bf16 autocast step also runs fp32 ops: see ``autocast_peak``
     if device.type == "cuda":
         n, conv = (2048, (16, 128, 32)) if quick else (8192, (64, 256, 56))
     else:
@@ -98,6 +103,18 @@ def measure_peaks(device: torch.device, dtypes: tuple[str, ...] = ("fp32", "bf16
             cv = conv_flops_per_s(device, dtype, *conv)
             peaks[name] = {"matmul": mm, "conv": cv, "peak": max(mm, cv)}
     return peaks
+
+
+def autocast_peak(peaks: dict[str, dict[str, float]], dtype: str) -> float:
+    """The peak FLOP/s a step run under ``dtype`` can reach: the MFU denominator.
+
+    A bf16 step is an *autocast* step: norms, softmax, losses and whatever autocast keeps in fp32 run in fp32, so
+    its ceiling is the faster of the two precisions' peaks. On a CPU without AVX512-BF16 / AMX, bf16 matmuls are
+    emulated (a few GFLOP/s against ~100 fp32) and dividing by the bf16 peak alone gives an MFU far above 100 %.
+    """
+    if dtype == "bf16":
+        return max(peaks["bf16"]["peak"], peaks["fp32"]["peak"])
+    return peaks[dtype]["peak"]
 
 
 class PeakMemory:
@@ -152,7 +169,8 @@ def _proc_status_gb(field: str) -> float | None:
 def machine() -> dict[str, object]:
     """What the numbers were measured on: device, threads, and the load average (other jobs skew timings)."""
     info: dict[str, object] = {"device": str(default_device()), "torch": torch.__version__,
-                               "threads": torch.get_num_threads(), "cpus": os.cpu_count()}
+                               "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
+                               "native_bf16": native_bf16(default_device())}
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name()
     if hasattr(os, "getloadavg"):
