@@ -2,6 +2,7 @@ import argparse
 import dataclasses
 import json
 import math
+import time
 
 import pytest
 import torch
@@ -48,10 +49,39 @@ def test_a_bf16_autocast_step_is_measured_against_the_faster_precision():
     assert autocast_peak(native, "bf16") == 650e9 and autocast_peak(native, "fp32") == 100e9
 
 
-def test_a_bf16_only_bench_also_measures_the_fp32_peak():
+def test_a_bf16_only_bench_also_measures_the_fp32_peak(monkeypatch):
+    import driveworld.bench.peak as peak
+
+    measured = []
+    monkeypatch.setattr(peak, "matmul_flops_per_s", lambda device, dtype, n: measured.append(dtype) or 2.0)
+    monkeypatch.setattr(peak, "conv_flops_per_s", lambda device, dtype, *shape: 3.0)
     peaks = measure_peaks(torch.device("cpu"), ("bf16",), quick=True)
-    assert set(peaks) == {"fp32", "bf16"}
-    assert all(p["peak"] == max(p["matmul"], p["conv"]) > 0 for p in peaks.values())
+    assert measured == [torch.float32, torch.bfloat16]
+    assert peaks == {name: {"matmul": 2.0, "conv": 3.0, "peak": 3.0} for name in ("fp32", "bf16")}
+
+
+def test_peak_timing_stops_at_its_budget():
+    import driveworld.bench.peak as peak
+
+    calls = []
+    slow = peak.time_calls(lambda: calls.append(time.sleep(0.05)), torch.device("cpu"), 10, warmup=2, budget_s=0.01)
+    assert len(slow) == 1 and len(calls) == 2  # one warm-up, one timed call
+    fast = peak.time_calls(lambda: None, torch.device("cpu"), 10, warmup=2, budget_s=10.0)
+    assert len(fast) == 10
+
+
+def test_checkpointing_only_runs_just_the_checkpointed_step(capsys, monkeypatch):
+    import driveworld.bench.cli as cli
+
+    variants = []
+    real = cli._run_dtype
+    monkeypatch.setattr(cli, "_run_dtype", lambda *a, **k: variants.append(k.get("variant")) or real(*a, **k))
+    code, out, _ = _bench(capsys, "--preset", "debug", "--dtype", "fp32", "--steps", "1", "--warmup", "0",
+                          "--no-data", "--checkpointing-only", "--json")
+    assert code == 0 and variants == ["checkpointing"]
+    report = json.loads(out)
+    assert report["peak_mem_gb"] == report["checkpointing"]["peak_mem_gb"] > 0 and "runs" not in report
+    assert report["checkpointing"]["backbone_chunk"] == 0 and report["checkpointing"]["norm_eval"] is False
 
 
 def test_bad_options_exit_2_with_one_line(capsys):

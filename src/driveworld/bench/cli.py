@@ -4,6 +4,7 @@
     driveworld bench --preset cpu --compile                    # + torch.compile
     driveworld bench --preset cpu --pool-ab                    # + steps with the BEV pooling before / after
     driveworld bench --preset paper --image-size 112x200 --bev 50 --dtype fp32 --steps 1 --checkpointing
+    driveworld bench --preset paper --dtype fp32 --steps 1 --warmup 0 --checkpointing-only --json   # full size
     driveworld bench --compare-lss --compare-rssm              # peers' settings only, no training step
     driveworld bench --compare-sca                             # BEVFormer-style layer memory, whole vs chunked
     driveworld bench --compare-sca --sca-frames 4 --sca-bev 200 --sca-paths chunked --sca-repeats 1  # paper layer
@@ -163,6 +164,15 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
                          "bev": [cfg.grid.ny, cfg.grid.nx], "occ_size": list(cfg.occ_size),
                          "view_transform": cfg.encoder.view_transform, "backbone": f"resnet{cfg.encoder.depth}"
                          + ("-dcn" if cfg.encoder.dcn else "")}}
+    if args.checkpointing_only:
+        # The paper preset at full size: its plain step does not fit in memory, so it is never run.
+        run, _ = _run_dtype(cfg, args, device, primary, {}, variant="checkpointing")
+        report.update(step_s=run["step_s"], clips_per_s=run["clips_per_s"], peak_mem_gb=run["peak_mem_gb"],
+                      checkpointing={"step_s": run["step_s"], "step_s_all": run["step_s_all"],
+                                     "peak_mem_gb": run["peak_mem_gb"], "backbone_chunk": cfg.encoder.backbone_chunk,
+                                     "norm_eval": cfg.encoder.norm_eval})
+        report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
+        return report
     peaks = measure_peaks(device, dtypes, quick=args.preset == "debug")
     report["peak"] = peaks
     runs = {}
@@ -231,6 +241,9 @@ def _print_human(report: dict) -> None:
         if name in report:
             print(f"{name}: {json.dumps(report[name], indent=1)}")
     if "runs" not in report:
+        if "checkpointing" in report:
+            print(f"preset {report['preset']} {report['config']}, batch {report['batch_size']}, {report['dtype']}")
+            print(f"checkpointing: {json.dumps(report['checkpointing'])}")
         return
     print(f"preset {report['preset']} {report['config']}, batch {report['batch_size']}")
     for dtype, peak in report["peak"].items():
@@ -276,6 +289,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bev", type=int, default=None, help="override the BEV and occupancy grid to N x N cells")
     p.add_argument("--compile", action="store_true", help="also torch.compile the model (reports failures)")
     p.add_argument("--checkpointing", action="store_true", help="also measure with activation checkpointing")
+    p.add_argument("--checkpointing-only", action="store_true",
+                   help="only the step with activation checkpointing, no FLOP count (the full-size paper preset)")
     p.add_argument("--pool-ab", action="store_true",
                    help="also time whole steps alternating the LSS pooling with the one it replaced (issue #9)")
     p.add_argument("--no-breakdown", action="store_true", help="skip the instrumented per-module step")

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from driveworld.train.numerics import native_bf16
 
 DTYPES: dict[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16}
+PEAK_BUDGET_S = 3.0  # per micro-benchmark: ~0.3 s where the dtype is fast, a cap where it is emulated
 
 
 def default_device() -> torch.device:
@@ -35,17 +36,32 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_calls(fn: Callable[[], object], device: torch.device, repeats: int, warmup: int = 2) -> list[float]:
-    """Seconds of each of ``repeats`` calls of ``fn`` after ``warmup`` untimed calls (device-synchronised)."""
+def time_calls(fn: Callable[[], object], device: torch.device, repeats: int, warmup: int = 2,
+               budget_s: float | None = None) -> list[float]:
+    """Seconds of each of ``repeats`` calls of ``fn`` after ``warmup`` untimed calls (device-synchronised).
+
+    ``budget_s`` stops early once that much time has passed (after at least one warm-up and one timed call): a
+    slow path, such as bf16 matmuls emulated on a CPU without native bf16 (~1 GFLOP/s), then costs seconds, not
+    a minute, and its fastest call is still a fair peak.
+    """
+    start_all = time.perf_counter()
+
+    def spent() -> bool:
+        return budget_s is not None and time.perf_counter() - start_all > budget_s
+
     for _ in range(warmup):
         fn()
-    synchronize(device)
+        synchronize(device)
+        if spent():
+            break
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         synchronize(device)
         times.append(time.perf_counter() - start)
+        if spent():
+            break
     return times
 
 
@@ -69,7 +85,7 @@ def median(values: list[float]) -> float:
 def matmul_flops_per_s(device: torch.device, dtype: torch.dtype, n: int, repeats: int = 10) -> float:
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
-    return 2 * n**3 / min(time_calls(lambda: a @ b, device, repeats))
+    return 2 * n**3 / min(time_calls(lambda: a @ b, device, repeats, budget_s=PEAK_BUDGET_S))
 
 
 def conv_flops_per_s(device: torch.device, dtype: torch.dtype, batch: int, channels: int, size: int,
@@ -78,7 +94,7 @@ def conv_flops_per_s(device: torch.device, dtype: torch.dtype, batch: int, chann
     x = torch.randn(batch, channels, size, size, device=device, dtype=dtype)
     w = torch.randn(channels, channels, 3, 3, device=device, dtype=dtype)
     flops = 2 * batch * channels * channels * 9 * size * size
-    return flops / min(time_calls(lambda: F.conv2d(x, w, padding=1), device, repeats))
+    return flops / min(time_calls(lambda: F.conv2d(x, w, padding=1), device, repeats, budget_s=PEAK_BUDGET_S))
 
 
 def measure_peaks(device: torch.device, dtypes: tuple[str, ...] = ("fp32", "bf16"),

@@ -61,6 +61,11 @@ class ResNetBackbone(nn.Module):
             the tiny test presets, whose weights cannot be loaded from torchvision files).
         dcn_stages: stages (1..4) whose blocks use ``ModulatedDeformConv3x3`` for ``conv2``.
         out_stages: stages whose outputs ``forward`` returns, strides 4, 8, 16, 32 for stages 1..4.
+        norm_eval: freeze every BatchNorm, as BEVFormer / UniAD configure the ResNet101-DCN they fine-tune
+            (``norm_cfg=dict(type='BN2d', requires_grad=False), norm_eval=True``): the layers stay in eval mode
+            (running statistics from the loaded weights, never updated) and their affine parameters get no
+            gradient. Each image is then normalised independently of the others in its batch, which is what
+            lets ``BEVEncoder`` run the backbone a few images at a time under checkpointing with unchanged math.
 
     Input (B, 3, H, W); output a list of (B, C_i, H / s_i, W / s_i), one per ``out_stages`` entry.
     """
@@ -71,8 +76,10 @@ class ResNetBackbone(nn.Module):
         base_width: int = 64,
         dcn_stages: Sequence[int] = (),
         out_stages: Sequence[int] = (3, 4),
+        norm_eval: bool = False,
     ) -> None:
         super().__init__()
+        self.norm_eval = norm_eval
         if depth not in RESNET_SPECS:
             raise ValueError(f"ResNet depth must be one of {sorted(RESNET_SPECS)}, got {depth}")
         if not out_stages or any(s not in (1, 2, 3, 4) for s in (*out_stages, *dcn_stages)):
@@ -97,6 +104,20 @@ class ResNetBackbone(nn.Module):
         for name, m in self.named_modules():
             if isinstance(m, (nn.Conv2d, DeformConv2d)) and not name.endswith("conv_offset"):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        if norm_eval:
+            for m in self.norms():
+                m.requires_grad_(False)
+            self.train(self.training)
+
+    def norms(self) -> list[nn.BatchNorm2d]:
+        return [m for m in self.modules() if isinstance(m, nn.BatchNorm2d)]
+
+    def train(self, mode: bool = True) -> ResNetBackbone:
+        super().train(mode)
+        if self.norm_eval:  # after every model.train(): the frozen statistics must never be updated
+            for m in self.norms():
+                m.eval()
+        return self
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))

@@ -47,6 +47,11 @@ class EncoderConfig:
     sca_points: int = 4  # sampling points per reference point
     sca_layers: int = 1
     sca_chunk_cameras: int = 0  # BEVFormer maps sampled at a time (0: all; 1 under activation checkpointing)
+    # Freeze the backbone's BatchNorms (BEVFormer / UniAD: requires_grad=False, norm_eval=True); see ResNetBackbone.
+    norm_eval: bool = False
+    # Images through the backbone at a time under activation checkpointing, each group recomputed in backward
+    # (0: 1 when norm_eval is on, else all at once; with trainable BatchNorm a group would get its own statistics).
+    backbone_chunk: int = 0
     bev_blocks: int = 2  # residual blocks per level of the BEV encoder after the view transform (0: none)
     bev_levels: int = 3  # its resolution levels (models.bev_net)
 
@@ -112,6 +117,10 @@ class WorldModelConfig:
         if self.encoder.stride not in (4, 8, 16, 32):
             raise ValueError(f"encoder.stride must be a ResNet stage stride (4, 8, 16, 32), got "
                              f"{self.encoder.stride}")
+        if self.encoder.backbone_chunk < 0 or (self.encoder.backbone_chunk and not self.encoder.norm_eval):
+            raise ValueError(f"encoder.backbone_chunk={self.encoder.backbone_chunk} must be >= 0 and needs "
+                             "encoder.norm_eval=true: with trainable BatchNorm each group of images would be "
+                             "normalised with its own statistics, not the batch's")
         if self.mln and self.mssm.num_objects > self.grid.nx * self.grid.ny:
             raise ValueError(f"mssm.num_objects={self.mssm.num_objects} exceeds the "
                              f"{self.grid.ny}x{self.grid.nx} BEV cells it is picked from")
@@ -122,7 +131,7 @@ class WorldModelConfig:
 def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
     stages = [s for s, stride in zip((1, 2, 3, 4), (4, 8, 16, 32), strict=True) if stride >= cfg.stride]
     backbone = ResNetBackbone(cfg.depth, cfg.base_width, dcn_stages=(3, 4) if cfg.dcn else (),
-                              out_stages=stages)
+                              out_stages=stages, norm_eval=cfg.norm_eval)
     if cfg.weights:
         load_backbone_weights(backbone, cfg.weights)
     neck = FPNNeck(backbone.out_channels, backbone.out_strides, cfg.channels, cfg.stride)
@@ -132,7 +141,7 @@ def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
         view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers,
                                      cfg.sca_chunk_cameras)
     bev_net = BEVResNet(cfg.channels, cfg.bev_blocks, cfg.bev_levels) if cfg.bev_blocks else None
-    return BEVEncoder(backbone, neck, view, cfg.stride, bev_net=bev_net)
+    return BEVEncoder(backbone, neck, view, cfg.stride, bev_net=bev_net, backbone_chunk=cfg.backbone_chunk)
 
 
 def _build_prompt(cfg: WorldModelConfig) -> TaskPrompt | None:
@@ -201,12 +210,13 @@ def cpu() -> WorldModelConfig:
 
 def paper() -> WorldModelConfig:
     """Paper Sec. 4.1: ResNet101-DCN, BEV 200 x 200, occupancy 200 x 200 x 16, T = L = 4. The view transform
-    is BEVFormer's spatial cross-attention because the pre-trained encoder is fine-tuned inside BEVFormer
-    and UniAD."""
+    is BEVFormer's spatial cross-attention and the backbone's BatchNorm is frozen, as in the BEVFormer and
+    UniAD configs in which the pre-trained encoder is fine-tuned."""
     return WorldModelConfig(
         image_size=(900, 1600), grid=BEVGrid(nx=200, ny=200), occ_size=(200, 200, 16),
         encoder=EncoderConfig(depth=101, dcn=True, channels=256, stride=16, view_transform="bevformer",
-                              sca_heights=4, sca_points=8, bev_blocks=0),  # BEVFormer: no BEV ResNet
+                              sca_heights=4, sca_points=8, bev_blocks=0,  # BEVFormer: no BEV ResNet
+                              norm_eval=True),  # BEVFormer's frozen BatchNorm
         mssm=MSSMConfig(embed_dim=512, hidden_dim=512, state_dim=64, memory_size=8, num_objects=32),
         decoder=DecoderConfig(channels=128, upsamples=4, occ_channels=16, policy_hidden=256),
     )
