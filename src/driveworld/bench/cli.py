@@ -166,10 +166,11 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
                          + ("-dcn" if cfg.encoder.dcn else "")}}
     if args.checkpointing_only:
         # The paper preset at full size: its plain step does not fit in memory, so it is never run.
-        run, _ = _run_dtype(cfg, args, device, primary, {}, variant="checkpointing")
+        run, step = _run_dtype(cfg, args, device, primary, {}, variant="checkpointing")
         report.update(step_s=run["step_s"], clips_per_s=run["clips_per_s"], peak_mem_gb=run["peak_mem_gb"],
                       checkpointing={"step_s": run["step_s"], "step_s_all": run["step_s_all"],
-                                     "peak_mem_gb": run["peak_mem_gb"], "backbone_chunk": cfg.encoder.backbone_chunk,
+                                     "peak_mem_gb": run["peak_mem_gb"],
+                                     "backbone_chunk": step.model.encoder.backbone_chunk,
                                      "norm_eval": cfg.encoder.norm_eval})
         report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
         return report
