@@ -14,6 +14,7 @@ Exit code 0 on success; a user error prints a one-line reason on stderr and exit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import shutil
@@ -61,8 +62,8 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from driveworld.sim.export import export_nuscenes
-    from driveworld.sim.export_openscene import export_openscene
+    from driveworld.sim.export import NuScenesStream
+    from driveworld.sim.export_openscene import OpenSceneStream
     from driveworld.sim.preview import save_preview
 
     cfg = _world_config(args)
@@ -73,23 +74,36 @@ def cmd_sim(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and any(out.iterdir()) and not args.overwrite:
         raise UserError(f"{out} exists and is not empty; pass --overwrite to replace it")
+    export: NuScenesStream | OpenSceneStream | None = None
+    if out is not None and args.format == "nuscenes":
+        try:
+            export = NuScenesStream(out, version=args.version, overwrite=args.overwrite)
+        except ValueError as err:  # a bad --version, reported before anything is simulated
+            raise UserError(str(err)) from None
+    elif out is not None:
+        export = OpenSceneStream(out, overwrite=args.overwrite)
     t0 = time.perf_counter()
-    scenes = []
-    for scene in tqdm(generate_world(cfg, args.scenes, args.seed), total=args.scenes, desc="simulating scenes",
-                      unit="scene", disable=args.quiet):
-        scenes.append(scene)
-    if args.preview:
-        path = save_preview(scenes[0].frames[len(scenes[0].frames) // 2], Path(args.preview))
-        print(f"preview written to {path}")
-    if out is not None:
-        if args.format == "nuscenes":
-            export_nuscenes(scenes, out, version=args.version, overwrite=args.overwrite)
-            print(f"nuScenes-format root written to {out} (version folder: {args.version})")
-        else:
-            export_openscene(scenes, out, overwrite=args.overwrite)
-            print(f"OpenScene-format root written to {out}")
-    n_frames = sum(len(s.frames) for s in scenes)
-    print(f"{len(scenes)} scenes, {n_frames} keyframes in {time.perf_counter() - t0:.1f} s")
+    n_scenes = n_frames = 0
+    # Each scene is exported (its heavy files written, its arrays dropped) as soon as it is simulated, so memory
+    # holds one scene plus the exporter's light records. The bar is updated by hand: iterating tqdm(generator)
+    # would keep the previous scene referenced in tqdm's own loop while the next one is simulated.
+    with (export if export is not None else contextlib.nullcontext(),
+          tqdm(total=args.scenes, desc="simulating scenes", unit="scene", disable=args.quiet) as bar):
+        for scene in generate_world(cfg, args.scenes, args.seed):
+            if args.preview and n_scenes == 0:
+                path = save_preview(scene.frames[len(scene.frames) // 2], Path(args.preview))
+                bar.write(f"preview written to {path}")
+            if export is not None:
+                export.add(scene)
+            n_scenes += 1
+            n_frames += len(scene.frames)
+            del scene  # before generate_world simulates the next one
+            bar.update(1)
+    if out is not None and args.format == "nuscenes":
+        print(f"nuScenes-format root written to {out} (version folder: {args.version})")
+    elif out is not None:
+        print(f"OpenScene-format root written to {out}")
+    print(f"{n_scenes} scenes, {n_frames} keyframes in {time.perf_counter() - t0:.1f} s")
     return 0
 
 

@@ -2,7 +2,11 @@
 
 The result opens unmodified with ``nuscenes.nuscenes.NuScenes(version, dataroot)`` and
 ``nuscenes.can_bus.can_bus_api.NuScenesCanBus(dataroot)``; the ``gts/`` folder follows Occ3D-nuScenes.
-Layout of ``export_nuscenes(scenes, out, version)``::
+``export_nuscenes(scenes, out, version)`` exports a list; :class:`NuScenesStream` (or
+:func:`export_nuscenes_stream` over any iterable) takes the scenes one at a time and writes each scene's sensor
+data and Occ3D labels as soon as it arrives, keeping only a light record of it (:func:`light_scene`) for the
+tables, maps, CAN bus and meta written at the end, so memory is bounded by one scene plus those records.
+Layout::
 
     out/
       <version>/                      13 nuScenes tables: attribute, calibrated_sensor, category, ego_pose,
@@ -37,7 +41,9 @@ data: 161-168, 170-176, 309-314); other names are exported all the same.
 
 from __future__ import annotations
 
-from dataclasses import replace
+import functools
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +52,7 @@ from PIL import Image, ImageDraw
 from .. import __version__
 from ..classes import OCC3D_CLASSES
 from .export_io import (
-    atomic_root,
+    StreamingExport,
     nearest_can,
     to_jsonable,
     write_jpg,
@@ -57,13 +63,14 @@ from .export_io import (
 )
 from .export_tables import (
     build_tables,
+    check_scene_names,
     log_name,
     map_token,
     sample_data_filename,
     sample_token,
-    validate_scenes,
+    validate_scene,
 )
-from .record import MapLayers, SceneRecord
+from .record import FrameRecord, MapLayers, SceneRecord
 
 MAP_RESOLUTION = 0.1  # m / px, the devkit's native map resolution
 
@@ -90,21 +97,85 @@ def export_nuscenes(scenes: list[SceneRecord], out: Path, version: str = "v1.0-t
     complete dataset or untouched. Raises FileExistsError if ``out`` is a non-empty path and ``overwrite``
     is False, ValueError (naming scene, frame and field) if a record is invalid, e.g. a non-finite pose.
     """
+    _check_version(version)
+    check_scene_names([s.name for s in scenes])  # the list's cross-scene checks come first, as they always did
+    return export_nuscenes_stream(scenes, out, version, overwrite)
+
+
+def export_nuscenes_stream(scenes: Iterable[SceneRecord], out: Path, version: str = "v1.0-trainval",
+                           overwrite: bool = False) -> Path:
+    """:func:`export_nuscenes` over an iterable (e.g. ``generate_world(...)``), holding one scene at a time.
+
+    An exception raised by ``scenes`` itself aborts the export like an invalid record: nothing appears at
+    ``out``. The output is byte-identical to ``export_nuscenes(list(scenes), ...)``.
+    """
+    with NuScenesStream(out, version, overwrite) as export:
+        for scene in scenes:
+            export.add(scene)
+            # Unbind before the loop asks for the next scene, or this one stays alive while it is simulated.
+            del scene
+    return export.out
+
+
+def _check_version(version: str) -> None:
     if not version or Path(version).name != version or version.startswith("."):
         raise ValueError(f"version {version!r} must be a plain directory name such as 'v1.0-trainval'")
-    validate_scenes(scenes)
-    out = Path(out)
-    by_location: dict[str, list[SceneRecord]] = {}
-    for scene in scenes:
-        by_location.setdefault(scene.location, []).append(scene)
-    rasters = {location: _location_raster(members) for location, members in by_location.items()}
-    # max(0.0, ...) first, so an origin at exactly 0 gives an offset of 0.0, not -0.0.
-    offsets = {location: (max(0.0, -x0), max(0.0, -y0)) for location, (_, (x0, y0)) in rasters.items()}
-    shifted = [_shift_scene(scene, offsets[scene.location]) for scene in scenes]
-    # Everything that can fail on content is computed before the first file is written.
-    tables = build_tables(shifted)
-    meta = _meta(shifted, version, offsets)
-    with atomic_root(out, overwrite) as root:
+
+
+class NuScenesStream(StreamingExport):
+    """A nuScenes export fed one scene at a time (see :class:`~.export_io.StreamingExport`)::
+
+        with NuScenesStream(out, version) as export:
+            for scene in generate_world(cfg, n, seed):
+                export.add(scene)
+
+    ``add`` validates the scene and writes its camera / lidar files and Occ3D labels + flow (all in sensor or
+    ego frames, so independent of the global offsets) and keeps :func:`light_scene` of it in ``scenes``; the
+    location's map raster is kept once, bit-packed. The global offsets need every scene of a location, so the
+    maps, the 13 tables, the CAN bus (global poses), splits.json and driveworld_meta.json are written when the
+    block ends, exactly as :func:`export_nuscenes` writes them.
+    """
+
+    def __init__(self, out: Path, version: str = "v1.0-trainval", overwrite: bool = False) -> None:
+        _check_version(version)
+        super().__init__(out, overwrite)
+        self.version = version
+        self.scenes: list[SceneRecord] = []  # light records, in arrival order
+        self._names: set[str] = set()
+        self._masks: dict[str, list[_PackedMask]] = {}  # location -> its distinct drivable rasters
+
+    def _add(self, root: Path, scene: SceneRecord) -> None:
+        validate_scene(scene, self._names)
+        light = light_scene(scene)
+        # A dry run of the end-of-export tables and meta for this scene alone: a record they cannot hold (a pose
+        # that is no rotation, meta that is no JSON) fails at its own scene, not after the whole world is simulated.
+        build_tables([light])
+        _meta([light], self.version, {})
+        _write_sensor_data(root, scene)
+        _write_occ3d(root, scene)
+        if scene.map_raster is not None:
+            mask = _PackedMask.of(scene.map_raster, scene.map_origin)
+            # Scenes of a location share its raster: keep one copy. Pasting an equal mask at the same place
+            # again would not change the canvas, so skipping it keeps the png identical.
+            known = self._masks.setdefault(scene.location, [])
+            if not any(mask.same(k) for k in known):
+                known.append(mask)
+        self.scenes.append(light)
+
+    def _finish(self, root: Path) -> None:
+        scenes, version = self.scenes, self.version
+        if not scenes:
+            raise ValueError("no scenes to export")
+        by_location: dict[str, list[SceneRecord]] = {}
+        for scene in scenes:
+            by_location.setdefault(scene.location, []).append(scene)
+        rasters = {location: _location_raster(self._masks.get(location, []), members[0].map_layers.drivable)
+                   for location, members in by_location.items()}
+        # max(0.0, ...) first, so an origin at exactly 0 gives an offset of 0.0, not -0.0.
+        offsets = {location: (max(0.0, -x0), max(0.0, -y0)) for location, (_, (x0, y0)) in rasters.items()}
+        shifted = [_shift_scene(scene, offsets[scene.location]) for scene in scenes]
+        tables = build_tables(shifted)
+        meta = _meta(shifted, version, offsets)
         for location, (mask, (x0, y0)) in rasters.items():
             write_png(root / "maps" / f"{map_token(location)}.png",
                       _map_png(mask, x0 + offsets[location][0], y0 + offsets[location][1]))
@@ -117,35 +188,86 @@ def export_nuscenes(scenes: list[SceneRecord], out: Path, version: str = "v1.0-t
         for name, records in tables.items():
             write_json(root / version / f"{name}.json", records)
         for scene in shifted:
-            _write_sensor_data(root, scene)
-            _write_occ3d(root, scene)
             _write_can_bus(root, scene)
         splits: dict[str, list[str]] = {"train": [], "val": []}
         for scene in scenes:
             splits.setdefault(scene.split, []).append(scene.name)
         write_json(root / "splits.json", splits)
         write_json(root / "driveworld_meta.json", meta)
-    return out
+
+
+def light_scene(scene: SceneRecord) -> SceneRecord:
+    """``scene`` without its heavy arrays: what the tables, maps, CAN-bus and meta writers still read.
+
+    Camera images become zero-size (H, W, 0) placeholders (the sample_data table reads each image's H, W);
+    lidar, Occ3D labels and flow zero-size arrays of their dtype; depth, semantic and OpenScene maps are
+    dropped, and so is the map raster (:class:`NuScenesStream` keeps it per location). Poses, boxes, CAN,
+    calibration, map layers and meta are shared with ``scene``, not copied; ``scene`` itself is not changed.
+    """
+    return replace(scene, frames=[_light_frame(f) for f in scene.frames], map_raster=None)
+
+
+def _light_frame(frame: FrameRecord) -> FrameRecord:
+    images = {ch: _placeholder((*np.shape(image)[:2], 0), np.asarray(image).dtype.str)
+              for ch, image in frame.images.items()}
+    return replace(frame, images=images, lidar=_empty_like(frame.lidar),
+                   occ_semantics=_empty_like(frame.occ_semantics), mask_lidar=_empty_like(frame.mask_lidar),
+                   mask_camera=_empty_like(frame.mask_camera), flow=_empty_like(frame.flow),
+                   depth={}, semantic={}, openscene={})
+
+
+def _empty_like(array: np.ndarray) -> np.ndarray:
+    """A zero-size array with ``array``'s dtype and number of dimensions."""
+    return _placeholder((0,) * np.ndim(array), np.asarray(array).dtype.str)
+
+
+@functools.cache
+def _placeholder(shape: tuple[int, ...], dtype: str) -> np.ndarray:
+    # Shared and read-only: thousands of frames hold the same few empty arrays instead of one object each.
+    array = np.empty(shape, dtype=dtype)
+    array.flags.writeable = False
+    return array
 
 
 # ----------------------------------------------------------------------------------------------------- maps
-def _location_raster(scenes: list[SceneRecord]) -> tuple[np.ndarray, tuple[float, float]]:
+@dataclass
+class _PackedMask:
+    """A scene's drivable raster as a bool mask packed 8 pixels per byte (row index along +y), and its origin."""
+
+    bits: np.ndarray  # np.packbits of the (H, W) mask, row-major
+    shape: tuple[int, int]
+    origin: tuple[float, float]  # global (x, y) of pixel (0, 0)'s corner
+
+    @classmethod
+    def of(cls, raster: np.ndarray, origin: tuple[float, float]) -> _PackedMask:
+        mask = np.asarray(raster) > 0
+        return cls(np.packbits(mask, axis=None), mask.shape, (float(origin[0]), float(origin[1])))
+
+    def same(self, other: _PackedMask) -> bool:
+        return self.shape == other.shape and self.origin == other.origin and np.array_equal(self.bits, other.bits)
+
+    def unpack(self) -> np.ndarray:
+        return np.unpackbits(self.bits, count=self.shape[0] * self.shape[1]).reshape(self.shape).astype(bool)
+
+
+def _location_raster(masks: list[_PackedMask], drivable: list[np.ndarray]
+                     ) -> tuple[np.ndarray, tuple[float, float]]:
     """A location's drivable mask (bool, row index along +y) and the global (x, y) of its pixel (0, 0) corner.
 
     Scenes of one location usually share one raster; if they carry different crops, they are pasted onto a
-    common canvas. Without any raster the drivable polygons of the vector map are rasterised instead.
+    common canvas. Without any raster the location's ``drivable`` polygons (its first scene's vector map) are
+    rasterised instead.
     """
-    rasters = [(np.asarray(s.map_raster) > 0, s.map_origin) for s in scenes if s.map_raster is not None]
-    if not rasters:
-        return _rasterize(scenes[0].map_layers.drivable)
-    x0 = min(float(origin[0]) for _, origin in rasters)
-    y0 = min(float(origin[1]) for _, origin in rasters)
-    placed = [(_pixels(origin[1] - y0), _pixels(origin[0] - x0), mask) for mask, origin in rasters]
-    height = max(row + mask.shape[0] for row, _, mask in placed)
-    width = max(col + mask.shape[1] for _, col, mask in placed)
+    if not masks:
+        return _rasterize(drivable)
+    x0 = min(m.origin[0] for m in masks)
+    y0 = min(m.origin[1] for m in masks)
+    placed = [(_pixels(m.origin[1] - y0), _pixels(m.origin[0] - x0), m) for m in masks]
+    height = max(row + m.shape[0] for row, _, m in placed)
+    width = max(col + m.shape[1] for _, col, m in placed)
     canvas = np.zeros((height, width), bool)
-    for row, col, mask in placed:
-        canvas[row:row + mask.shape[0], col:col + mask.shape[1]] |= mask
+    for row, col, m in placed:  # unpacked one at a time, so only one full-size copy exists besides the canvas
+        canvas[row:row + m.shape[0], col:col + m.shape[1]] |= m.unpack()
     return canvas, (x0, y0)
 
 

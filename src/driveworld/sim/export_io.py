@@ -4,7 +4,8 @@ Every writer here produces the same bytes for the same input, so two exports of 
 compared by hash: tokens are md5 digests of names, JSON is written with sorted keys, ``.npz`` archives carry
 a fixed zip timestamp (``numpy.savez`` stamps the wall clock), JPEGs use a fixed quality and PNGs carry no
 time chunk. :func:`atomic_root` builds an export in a temporary sibling directory and renames it into place,
-so a reader never sees a half-written dataset root.
+so a reader never sees a half-written dataset root; :class:`StreamingExport` wraps it for exporters that are
+fed one scene at a time.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ import shutil
 import tempfile
 import zipfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, TypeVar
 
 import numpy as np
 from PIL import Image
@@ -30,6 +32,7 @@ from .record import CanSample, SceneRecord
 JPEG_QUALITY = 90
 # Fixed member timestamp for .npz archives: the earliest date a zip entry can carry.
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+_Export = TypeVar("_Export", bound="StreamingExport")
 
 
 def token(*parts: object) -> str:
@@ -60,6 +63,70 @@ def atomic_root(out: Path, overwrite: bool) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+class StreamingExport:
+    """An export fed one scene at a time, built in :func:`atomic_root`'s temporary sibling of ``out``::
+
+        with Exporter(out) as export:
+            for scene in scenes:
+                export.add(scene)   # validates the scene and writes its per-scene files at once
+
+    Leaving the block without an exception writes the end-of-export files (subclasses' ``_finish``) and renames
+    the root into place; any exception inside the block (a bad record, the scene generator failing,
+    KeyboardInterrupt) removes the temporary directory and leaves ``out`` as it was. After a failed ``add`` the
+    root may hold part of that scene's files, so the export refuses to finish even if the caller caught the
+    error. Entering raises FileExistsError for a non-empty ``out`` unless ``overwrite``.
+    """
+
+    def __init__(self, out: Path, overwrite: bool = False) -> None:
+        self.out = Path(out)
+        self.overwrite = overwrite
+        self.root: Path | None = None  # the temporary directory while the block runs
+        self._atomic: AbstractContextManager[Path] | None = None
+        self._failed = False
+
+    def __enter__(self: _Export) -> _Export:
+        if self._atomic is not None:
+            raise RuntimeError("this export is already open")
+        atomic = atomic_root(self.out, self.overwrite)
+        self.root = atomic.__enter__()
+        self._atomic = atomic
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> bool:
+        atomic, root = self._atomic, self.root
+        assert atomic is not None and root is not None
+        self._atomic, self.root = None, None  # a closed export takes no more scenes
+        if exc_type is None:
+            try:
+                if self._failed:
+                    raise RuntimeError(f"export to {self.out} abandoned: an earlier add() failed")
+                self._finish(root)
+            except BaseException as err:
+                atomic.__exit__(type(err), err, err.__traceback__)  # removes the temporary root
+                raise
+        # atomic_root never suppresses an exception: it cleans up and lets it propagate.
+        return bool(atomic.__exit__(exc_type, exc, tb))
+
+    def add(self, scene: SceneRecord) -> None:
+        """Validate ``scene`` and write its per-scene files; the caller may drop ``scene`` afterwards."""
+        if self.root is None or self._atomic is None:
+            raise RuntimeError("add() needs an open export: use `with Exporter(out) as export: export.add(...)`")
+        if self._failed:
+            raise RuntimeError(f"export to {self.out} abandoned: an earlier add() failed")
+        try:
+            self._add(self.root, scene)
+        except BaseException:
+            self._failed = True
+            raise
+
+    def _add(self, root: Path, scene: SceneRecord) -> None:
+        raise NotImplementedError
+
+    def _finish(self, root: Path) -> None:
+        raise NotImplementedError
 
 
 def _replace(tmp: Path, out: Path) -> None:

@@ -2,7 +2,9 @@
 
 OpenScene (``docs/dataset_stats.md``) stores one pickle of per-frame dicts per nuPlan log, sensor blobs per
 log and sparse occupancy / flow files. A SceneRecord has no log, so each scene is one log
-(``driveworld-<location>-<scene>``) and the split folder is ``SceneRecord.split``. Layout::
+(``driveworld-<location>-<scene>``) and the split folder is ``SceneRecord.split``. Nothing of a scene is
+needed after its own files, so :class:`OpenSceneStream` / :func:`export_openscene_stream` write each scene as
+it arrives and keep only its log name for ``driveworld_meta.json``. Layout::
 
     out/
       meta_datas/<split>/<log_name>.pkl                   list of per-frame dicts (keys below)
@@ -34,6 +36,7 @@ voxels (class 11) are not stored.
 from __future__ import annotations
 
 import pickle
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +44,7 @@ import numpy as np
 from .. import __version__
 from ..classes import LIDAR, OCC3D_CLASSES
 from .export_io import (
-    atomic_root,
+    StreamingExport,
     check_finite,
     nearest_can,
     rotation_to_quaternion,
@@ -53,12 +56,13 @@ from .export_io import (
 from .export_tables import (
     annotation_token,
     check_occ3d_ids,
+    check_scene_names,
     instance_token,
     log_name,
     log_token,
     sample_token,
     scene_token,
-    validate_scenes,
+    validate_scene,
 )
 from .record import FrameRecord, SceneRecord
 
@@ -140,19 +144,50 @@ def export_openscene(scenes: list[SceneRecord], out: Path, overwrite: bool = Fal
     Same guarantees as :func:`driveworld.sim.export.export_nuscenes`: built in a temporary sibling and renamed
     into place; FileExistsError for a non-empty ``out`` without ``overwrite``; ValueError for invalid records.
     """
-    validate_scenes(scenes)
-    for scene in scenes:
+    check_scene_names([s.name for s in scenes])  # the list's cross-scene checks come first, as they always did
+    return export_openscene_stream(scenes, out, overwrite)
+
+
+def export_openscene_stream(scenes: Iterable[SceneRecord], out: Path, overwrite: bool = False) -> Path:
+    """:func:`export_openscene` over an iterable (e.g. ``generate_world(...)``), holding one scene at a time.
+
+    An exception raised by ``scenes`` itself aborts the export like an invalid record: nothing appears at
+    ``out``. The output is byte-identical to ``export_openscene(list(scenes), ...)``.
+    """
+    with OpenSceneStream(out, overwrite) as export:
+        for scene in scenes:
+            export.add(scene)
+            # Unbind before the loop asks for the next scene, or this one stays alive while it is simulated.
+            del scene
+    return export.out
+
+
+class OpenSceneStream(StreamingExport):
+    """An OpenScene export fed one scene at a time (see :class:`~.export_io.StreamingExport`).
+
+    ``add`` validates the scene (the checks of ``validate_scenes`` plus the OpenScene label shapes) and writes
+    its pickle, sensor blobs and sparse occupancy / flow. No file depends on another scene, so only ``logs``
+    (split -> log names) is kept, for the ``driveworld_meta.json`` written when the block ends.
+    """
+
+    def __init__(self, out: Path, overwrite: bool = False) -> None:
+        super().__init__(out, overwrite)
+        self.logs: dict[str, list[str]] = {}  # split -> log names, in arrival order
+        self._names: set[str] = set()
+
+    def _add(self, root: Path, scene: SceneRecord) -> None:
+        validate_scene(scene, self._names)
         for i, frame in enumerate(scene.frames):
             _check_openscene_labels(frame, f"scene {scene.name} frame {i}")
-    out = Path(out)
-    splits: dict[str, list[str]] = {}
-    with atomic_root(out, overwrite) as root:
-        for scene in scenes:
-            log = log_name(scene)
-            infos = [_frame_info(root, scene, i) for i in range(len(scene.frames))]
-            with open(_mkdir(root / "meta_datas" / scene.split) / f"{log}.pkl", "wb") as f:
-                pickle.dump(infos, f, protocol=PICKLE_PROTOCOL)
-            splits.setdefault(scene.split, []).append(log)
+        log = log_name(scene)
+        infos = [_frame_info(root, scene, i) for i in range(len(scene.frames))]
+        with open(_mkdir(root / "meta_datas" / scene.split) / f"{log}.pkl", "wb") as f:
+            pickle.dump(infos, f, protocol=PICKLE_PROTOCOL)
+        self.logs.setdefault(scene.split, []).append(log)
+
+    def _finish(self, root: Path) -> None:
+        if not self.logs:
+            raise ValueError("no scenes to export")
         write_json(root / "driveworld_meta.json", {
             "generator": "driveworld",
             "generator_version": __version__,
@@ -163,9 +198,8 @@ def export_openscene(scenes: list[SceneRecord], out: Path, overwrite: bool = Fal
                      "shape_xyz": list(OPENSCENE_GRID), "frame": "ego"},
             "flat_index": "z * 200 * 200 + y * 200 + x (row-major over (Z, Y, X)); free voxels (11) omitted",
             "flow": "float32 (N, 2) (vx, vy) m/s along the ego axes, row i belongs to occupancy row i",
-            "logs": splits,
+            "logs": self.logs,
         })
-    return out
 
 
 def _mkdir(path: Path) -> Path:

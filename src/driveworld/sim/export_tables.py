@@ -130,18 +130,33 @@ def sample_data_filename(scene: str, calib: SensorCalib, frame: FrameRecord) -> 
 
 # ------------------------------------------------------------------------------------------------- validation
 def validate_scenes(scenes: list[SceneRecord]) -> None:
-    """Check everything the exporters rely on before a single file is written.
+    """Check everything the exporters rely on; the streaming exporters run :func:`validate_scene` per scene.
 
     Raises ValueError naming the scene, frame and field of the first problem: a non-finite pose, box or
     CAN value, a missing image, a wrong label shape, an unknown category / attribute / visibility.
     """
-    if not scenes:
-        raise ValueError("no scenes to export")
-    names = [s.name for s in scenes]
-    if len(set(names)) != len(names):
-        raise ValueError(f"duplicate scene names: {sorted({n for n in names if names.count(n) > 1})}")
+    check_scene_names([s.name for s in scenes])
     for scene in scenes:
         _validate_scene(scene)
+
+
+def check_scene_names(names: list[str]) -> None:
+    """The cross-scene checks of :func:`validate_scenes`: at least one scene, no name used twice."""
+    if not names:
+        raise ValueError("no scenes to export")
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate scene names: {sorted({n for n in names if names.count(n) > 1})}")
+
+
+def validate_scene(scene: SceneRecord, seen: set[str]) -> None:
+    """:func:`validate_scenes` for one scene of a stream; ``seen`` holds the names before it and gains this one.
+
+    Raises the same ValueError texts; a repeated name is reported as soon as its second scene arrives.
+    """
+    if scene.name in seen:
+        raise ValueError(f"duplicate scene names: {[scene.name]}")
+    _validate_scene(scene)
+    seen.add(scene.name)
 
 
 def _validate_scene(scene: SceneRecord) -> None:
