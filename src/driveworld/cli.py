@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from driveworld.data import DataError
-from driveworld.sim.world import PRESETS, generate_world
+from driveworld.sim.world import PRESETS, VAL_LOCATIONS, generate_world, val_scenes
 
 
 class UserError(Exception):
@@ -48,6 +48,8 @@ def _world_config(args: argparse.Namespace):
         overrides["keyframes"] = args.keyframes
     if args.size is not None:
         overrides["image_size"] = _parse_size(args.size)
+    if getattr(args, "val_locations", None) is not None:
+        overrides["val_locations"] = args.val_locations
     return dataclasses.replace(cfg, **overrides)
 
 
@@ -69,6 +71,10 @@ def cmd_sim(args: argparse.Namespace) -> int:
     cfg = _world_config(args)
     if args.scenes < 1:
         raise UserError("--scenes must be at least 1")
+    try:
+        val_scenes(cfg, args.scenes)  # a split that cannot be made is refused before anything is simulated
+    except ValueError as err:
+        raise UserError(f"--val-locations {cfg.val_locations}: {err}") from None
     if args.out is None and args.preview is None:
         raise UserError("give --out DIR (to export a dataset) and/or --preview PNG")
     out = Path(args.out) if args.out else None
@@ -183,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--keyframes", type=int, default=None, help="keyframes per scene (overrides the preset)")
     s.add_argument("--size", default=None, help="camera HEIGHTxWIDTH (overrides the preset), e.g. 128x352")
     s.add_argument("--preview", default=None, help="write a PNG of the six cameras + BEV occupancy here")
+    s.add_argument("--val-locations", choices=VAL_LOCATIONS, default=None,
+                   help="held_out (default): the last scenes are val, in towns no train scene visits; shared: as "
+                        "nuScenes, val scenes are other drives through the train towns (the last scene of a town)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sim)

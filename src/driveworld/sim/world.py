@@ -47,6 +47,9 @@ ANNOTATION_RANGE = 55.0
 EPOCH_US = 1_533_151_603_547_590  # a nuScenes-era timestamp origin
 
 
+VAL_LOCATIONS = ("held_out", "shared")
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """Size of a generated world. ``image_size`` is (height, width)."""
@@ -62,6 +65,14 @@ class WorldConfig:
     lidar_azimuth: int = 1084
     warmup_s: float = 6.0
     val_fraction: float = 0.25
+    # "held_out": the last scenes are val, so val towns are (mostly) towns no train scene visits: appearance
+    # (each town samples its own palette) and layout are both new. "shared": as nuScenes' split, where val
+    # scenes are other drives through the cities the train scenes cover: the last scene of a town is val.
+    val_locations: str = "held_out"
+
+    def __post_init__(self) -> None:
+        if self.val_locations not in VAL_LOCATIONS:
+            raise ValueError(f"WorldConfig.val_locations must be one of {VAL_LOCATIONS}, got {self.val_locations!r}")
 
 
 PRESETS: dict[str, WorldConfig] = {
@@ -247,16 +258,36 @@ def _keyframe(loc: Location, cfg: WorldConfig, ego: EgoState, actors: list[Actor
     )
 
 
-def generate_world(cfg: WorldConfig, n_scenes: int, seed: int) -> Iterator[SceneRecord]:
-    """Yield ``n_scenes`` scenes (one at a time, to bound memory). Locations are shared by consecutive scenes."""
-    locations: dict[int, Location] = {}
+def val_scenes(cfg: WorldConfig, n_scenes: int) -> set[int]:
+    """Indices of the val scenes among ``n_scenes`` (``round(n_scenes * val_fraction)`` of them, none for one
+    scene). ``held_out``: the last ones. ``shared``: the last scene of as many towns, spread evenly over the
+    towns that have at least two scenes, so that every val town also has train scenes."""
     n_val = int(round(n_scenes * cfg.val_fraction)) if n_scenes > 1 else 0
+    if cfg.val_locations == "held_out":
+        return set(range(n_scenes - n_val, n_scenes))
+    spl = cfg.scenes_per_location
+    lasts = [min((loc + 1) * spl, n_scenes) - 1 for loc in range(-(-n_scenes // spl))
+             if min((loc + 1) * spl, n_scenes) - loc * spl >= 2]
+    if n_val > len(lasts):
+        raise ValueError(f"val_locations='shared' needs {n_val} towns with two or more scenes for {n_val} val "
+                         f"scenes, but {n_scenes} scenes at scenes_per_location={spl} give {len(lasts)}; "
+                         "give more scenes or a smaller val_fraction")
+    if n_val == 0:
+        return set()
+    return {lasts[int(k)] for k in np.round(np.linspace(len(lasts) - 1, 0, n_val)).astype(int)}
+
+
+def generate_world(cfg: WorldConfig, n_scenes: int, seed: int) -> Iterator[SceneRecord]:
+    """Yield ``n_scenes`` scenes (one at a time, to bound memory). Locations are shared by consecutive scenes;
+    which scenes are val follows ``cfg.val_locations`` (see ``val_scenes``)."""
+    locations: dict[int, Location] = {}
+    val = val_scenes(cfg, n_scenes)
     for i in range(n_scenes):
         loc_id = i // cfg.scenes_per_location
         if loc_id not in locations:
             locations.clear()  # one location in memory at a time
             locations[loc_id] = build_location(f"town-{loc_id:02d}", cfg, np.random.default_rng([seed, loc_id]))
-        split = "val" if i >= n_scenes - n_val else "train"
+        split = "val" if i in val else "train"
         yield simulate_scene(locations[loc_id], cfg, f"scene-{i + 1:04d}", f"town-{loc_id:02d}", split,
                              seed=int(np.random.default_rng([seed, 1000 + i]).integers(2**31)),
                              start_us=EPOCH_US + i * 100_000_000)
