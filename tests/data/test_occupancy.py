@@ -54,6 +54,43 @@ def test_masks_resample_with_any_or_all_and_flow_follows_the_winning_class():
     assert np.allclose(resample_flow(flow, sem, coarse)[0, 0, 0], [2.0, 2.0 / 3.0])
 
 
+def _reference_resample(sem, mask, flow, factors):
+    """Block by block, as the definitions read: most frequent occupied class (lowest id on ties, free only if
+    all free), any / all of the mask, mean flow over the fine voxels of the winning class."""
+    fx, fy, fz = factors
+    shape = tuple(n // f for n, f in zip(sem.shape, factors, strict=True))
+    out_sem, out_any, out_all = np.zeros(shape, np.int64), np.zeros(shape, bool), np.zeros(shape, bool)
+    out_flow = np.zeros((*shape, 2), np.float32)
+    for i, j, k in np.ndindex(*shape):
+        cut = (slice(i * fx, (i + 1) * fx), slice(j * fy, (j + 1) * fy), slice(k * fz, (k + 1) * fz))
+        classes, counts = np.unique(sem[cut][sem[cut] != FREE], return_counts=True)
+        winner = int(classes[np.argmax(counts)]) if len(classes) else FREE  # unique sorts: first max = lowest id
+        out_sem[i, j, k], out_any[i, j, k], out_all[i, j, k] = winner, mask[cut].any(), mask[cut].all()
+        out_flow[i, j, k] = flow[cut][sem[cut] == winner].mean(0)
+    return out_sem, out_any, out_all, out_flow
+
+
+@pytest.mark.parametrize("factors", [(2, 2, 2), (4, 2, 1), (1, 3, 2)])
+def test_resampling_matches_a_block_by_block_reference(factors):
+    rng = np.random.default_rng(sum(factors))
+    shape = (12, 12, 4)
+    # mostly uniform blocks (free air, road) with mixed ones, as on a real grid, plus pure noise at the top
+    sem = np.repeat(np.repeat(rng.choice([FREE, FREE, ROAD, CAR, POLE], (6, 6, 2)), 2, 0), 2, 1)
+    sem = np.repeat(sem, 2, 2)
+    sem[:, :, 3] = rng.integers(0, FREE + 1, (12, 12))
+    mask = rng.random(shape) < 0.1
+    mask[:4] = True  # whole blocks observed, for the 'all' rule
+    flow = rng.normal(size=(*shape, 2)).astype(np.float32) * (rng.random((*shape, 1)) < 0.5)
+    out_shape = tuple(n // f for n, f in zip(shape, factors, strict=True))
+    ref_sem, ref_any, ref_all, ref_flow = _reference_resample(sem, mask, flow, factors)
+    coarse = resample_majority(sem, out_shape)
+    assert np.array_equal(coarse, ref_sem)
+    assert np.array_equal(resample_mask(mask, out_shape), ref_any)
+    assert np.array_equal(resample_mask(mask, out_shape, "all"), ref_all)
+    assert np.allclose(resample_flow(flow, sem, coarse), ref_flow, atol=1e-6)
+    assert len(np.unique(ref_sem)) > 3 and 0 < ref_any.mean() < 1 and ref_all.any()  # the cases are all there
+
+
 def test_occ3d_reader_checks_the_grid_and_the_archive(world, tmp_path):
     sample = world.scenes[0].frames[0]
     labels = read_occ3d(world.nus_root / _first(world, "occ"), world.nus_root / _first(world, "flow"))

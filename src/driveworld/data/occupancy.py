@@ -31,7 +31,6 @@ from __future__ import annotations
 import zipfile
 import zlib
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -198,13 +197,14 @@ def _factors(in_shape: tuple[int, ...], out_shape: tuple[int, ...]) -> tuple[int
     return tuple(i // o for i, o in zip(in_shape, out_shape, strict=True))
 
 
-@lru_cache(maxsize=8)
-def _block_of(in_shape: tuple[int, int, int], out_shape: tuple[int, int, int]) -> np.ndarray:
-    """(X * Y * Z,) int64: the flat coarse-voxel index of every flat fine voxel (C order)."""
-    factors = _factors(in_shape, out_shape)
-    x, y, z = (np.arange(n) // k for n, k in zip(in_shape, factors, strict=True))
-    _, oy, oz = out_shape
-    return ((x[:, None, None] * oy + y[None, :, None]) * oz + z[None, None, :]).ravel()
+def _blocks(array: np.ndarray, out_shape: tuple[int, int, int]) -> np.ndarray:
+    """(X, Y, Z) -> (fx * fy * fz, prod(out_shape)): row j holds fine voxel j of every coarse voxel (coarse voxels
+    in C order). Offset-major so that reductions over a block run along contiguous rows (a reduction over a
+    short last axis is ~40x slower in numpy)."""
+    fx, fy, fz = _factors(array.shape, out_shape)
+    ox, oy, oz = out_shape
+    tiled = array.reshape(ox, fx, oy, fy, oz, fz).transpose(1, 3, 5, 0, 2, 4)
+    return np.ascontiguousarray(tiled).reshape(fx * fy * fz, ox * oy * oz)
 
 
 def resample_majority(sem: np.ndarray, out_shape: tuple[int, int, int], free: int = FREE,
@@ -217,13 +217,17 @@ def resample_majority(sem: np.ndarray, out_shape: tuple[int, int, int], free: in
     out_shape = tuple(int(s) for s in out_shape)
     if sem.shape == out_shape:
         return sem.astype(np.int64)
-    block = _block_of(sem.shape, out_shape)
-    n_blocks = int(np.prod(out_shape))
-    counts = np.bincount(block * num_classes + sem.ravel().astype(np.int64), minlength=n_blocks * num_classes)
-    counts = counts.reshape(n_blocks, num_classes)
-    counts[:, free] = 0
-    winner = counts.argmax(axis=1)  # argmax returns the first maximum: the lowest class id wins ties
-    winner[counts.max(axis=1) == 0] = free
+    blocks = _blocks(sem, out_shape)
+    lo, hi = blocks.min(axis=0), blocks.max(axis=0)
+    winner = lo.astype(np.int64)  # a block of one class (most of them: free air, road) is that class
+    mixed = np.flatnonzero(lo != hi)  # only these need counting (14 % of the blocks of a small world's frame)
+    if mixed.size:
+        rows = np.arange(mixed.size)[None, :] * num_classes + blocks[:, mixed].astype(np.int64)
+        counts = np.bincount(rows.ravel(), minlength=mixed.size * num_classes).reshape(mixed.size, num_classes)
+        counts[:, free] = 0
+        best = counts.argmax(axis=1)  # argmax returns the first maximum: the lowest class id wins ties
+        best[counts.max(axis=1) == 0] = free
+        winner[mixed] = best
     return winner.reshape(out_shape)
 
 
@@ -235,25 +239,22 @@ def resample_mask(mask: np.ndarray, out_shape: tuple[int, int, int], rule: str =
     out_shape = tuple(int(s) for s in out_shape)
     if mask.shape == out_shape:
         return mask
-    block = _block_of(mask.shape, out_shape)
-    n_blocks = int(np.prod(out_shape))
-    hits = np.bincount(block, weights=mask.ravel(), minlength=n_blocks)
-    per_block = mask.size // n_blocks
-    return (hits > 0 if rule == "any" else hits == per_block).reshape(out_shape)
+    blocks = _blocks(mask, out_shape)
+    return (blocks.any(axis=0) if rule == "any" else blocks.all(axis=0)).reshape(out_shape)
 
 
 def resample_flow(flow: np.ndarray, sem: np.ndarray, coarse: np.ndarray) -> np.ndarray:
     """(X, Y, Z, 2) flow -> coarse grid: the mean over the fine voxels whose class is the coarse voxel's."""
     if flow.shape[:3] == coarse.shape:
         return flow.astype(np.float32)
-    block = _block_of(sem.shape, coarse.shape)
-    n_blocks = coarse.size
-    match = np.asarray(sem).ravel() == coarse.ravel()[block]
-    support = np.bincount(block[match], minlength=n_blocks)
-    flat = np.asarray(flow, dtype=np.float32).reshape(-1, 2)
-    moving = match & flat.any(axis=1)  # only moving voxels add to the sums; static ones still count in support
-    out = np.stack([np.bincount(block[moving], weights=flat[moving, c], minlength=n_blocks) for c in range(2)], 1)
-    return (out / np.maximum(support, 1)[:, None]).astype(np.float32).reshape(*coarse.shape, 2)
+    out_shape = coarse.shape
+    match = _blocks(np.asarray(sem), out_shape) == coarse.reshape(1, -1)  # (k, n_coarse)
+    support = np.maximum(match.sum(axis=0), 1)
+    flow = np.asarray(flow, dtype=np.float32)
+    # summed in float64 (as a weighted bincount sums), then divided by the number of matching voxels
+    out = [np.where(match, _blocks(flow[..., c], out_shape), 0).sum(axis=0, dtype=np.float64) / support
+           for c in range(2)]
+    return np.stack(out, axis=1).astype(np.float32).reshape(*out_shape, 2)
 
 
 def resample(labels: OccLabels, out_shape: tuple[int, int, int], mask_rule: str = "any") -> OccLabels:
