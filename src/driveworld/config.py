@@ -55,10 +55,16 @@ class DataConfig:
     num_workers: int = 2
     stride: int = 1  # keyframes between the first frames of consecutive clips
     augment: bool = True
+    # MB of resampled occupancy labels each loading process keeps (data.cache.LabelCache): at stride 1 a keyframe
+    # is in T + L clips, so this saves up to T + L - 1 of every T + L label reads; 0 turns it off. 512 MB holds a
+    # small world's train split at the cpu preset's 100 x 100 x 8 grid (~0.9 MB a keyframe, flow included).
+    label_cache_mb: float = 512
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.num_workers < 0 or self.stride < 1:
             raise ConfigError("data.batch_size and data.stride must be >= 1 and data.num_workers >= 0")
+        if self.label_cache_mb < 0:
+            raise ConfigError(f"data.label_cache_mb must be >= 0 (0 turns the cache off), got {self.label_cache_mb}")
 
 
 @dataclass

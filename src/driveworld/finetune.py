@@ -47,7 +47,7 @@ def downstream_dataset(cfg: RunConfig, split: str) -> Dataset:
     map_size = cfg.downstream.map_size or (grid.ny, grid.nx)
     dataset = ClipDataset(index_file(d.root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
                           image_size=d.image_size, occ_size=d.occ_size, augment=False, split=split,
-                          seed=cfg.train.seed, map_size=map_size,
+                          seed=cfg.train.seed, map_size=map_size, label_cache_mb=d.label_cache_mb,
                           map_range=(grid.x_range[0], grid.y_range[0], grid.x_range[1], grid.y_range[1]))
     if split == "train":
         keep_fraction(dataset, cfg.downstream.fraction, cfg.train.seed)

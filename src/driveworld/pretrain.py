@@ -83,7 +83,8 @@ def default_dataset_factory(cfg: RunConfig, split: str) -> Dataset:
     def clips(root: str, part: int) -> ClipDataset:  # each part its own augmentation seed
         return ClipDataset(index_file(root), T=d.observe_steps, L=d.imagine_steps, stride=d.stride,
                            image_size=d.image_size, occ_size=d.occ_size, augment=d.augment and split == "train",
-                           split=split, seed=rng.fold_seed(cfg.train.seed, "part", part) if part else cfg.train.seed)
+                           split=split, seed=rng.fold_seed(cfg.train.seed, "part", part) if part else cfg.train.seed,
+                           label_cache_mb=d.label_cache_mb)
 
     if split != "train" or not d.extra_train:
         return clips(d.root, 0)

@@ -49,6 +49,7 @@ from torch.utils.data import Dataset
 
 from driveworld import keys
 from driveworld.data import DataError
+from driveworld.data.cache import LabelCache
 from driveworld.data.index import RIGID_TOL, ClipIndex, rigid_deviation
 from driveworld.data.maps import DEFAULT_RANGE, rasterizer
 from driveworld.data.occupancy import OCC_READERS, OccLabels, resample
@@ -69,6 +70,8 @@ class ClipDataset(Dataset):
     draw per clip, shared by its T frames), seeded by (seed, epoch, clip index) whatever process loads it;
     the epoch comes with the key (``dataset[(epoch, i)]``, see ``collate.EpochSampler``). require_can: refuse clips
     whose actions were derived from poses. split: only scenes of this split. dataroot: overrides the index's.
+    label_cache_mb: per-process budget of the ``cache.LabelCache`` of resampled occupancy labels (overlapping
+    clips share keyframes; 0 turns it off). Values are the same with or without it.
     """
 
     def __init__(self, index_path: Path, T: int = 4, L: int = 4, stride: int = 1,
@@ -76,7 +79,7 @@ class ClipDataset(Dataset):
                  augment: bool = False, on_error: str = "raise", map_size: tuple[int, int] | None = None,
                  map_range: tuple[float, float, float, float] = DEFAULT_RANGE, max_boxes: int = 128,
                  flow: bool = True, require_can: bool = False, split: str | None = None, seed: int = 0,
-                 dataroot: Path | None = None) -> None:
+                 dataroot: Path | None = None, label_cache_mb: float = 512) -> None:
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error {on_error!r} must be 'raise' or 'skip'")
         if T < 1 or L < 0 or stride < 1 or max_boxes < 1:
@@ -92,6 +95,7 @@ class ClipDataset(Dataset):
         self._pose_dev = rigid_deviation(a["ego2global"])
         self._cam_dev = rigid_deviation(a["cam2ego"]).max(axis=1, initial=0.0)
         self.skipped = 0
+        self.label_cache = LabelCache(label_cache_mb)
         self._bad: set[int] = set()
         self._maps: dict[str, object] = {}
         self.clips: list[int] = []
@@ -261,6 +265,14 @@ class ClipDataset(Dataset):
         return counts
 
     def _occupancy(self, f: int) -> OccLabels:
+        cached = self.label_cache.get(f)
+        if cached is not None:
+            return cached
+        labels = self._read_occupancy(f)
+        self.label_cache.put(f, labels)
+        return labels
+
+    def _read_occupancy(self, f: int) -> OccLabels:
         sample = self.index.samples[f]
         if not sample["occ"]:
             raise DataError(f"sample {sample['token']}: no occupancy label path in {self.index.path}")
