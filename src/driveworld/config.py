@@ -58,7 +58,7 @@ class DataConfig:
     # MB of resampled occupancy labels each loading process keeps (data.cache.LabelCache): at stride 1 a keyframe
     # is in T + L clips, so this saves up to T + L - 1 of every T + L label reads; 0 turns it off. 512 MB holds a
     # small world's train split at the cpu preset's 100 x 100 x 8 grid (~0.9 MB a keyframe, flow included).
-    label_cache_mb: float = 512
+    label_cache_mb: float = 512.0
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.num_workers < 0 or self.stride < 1:
