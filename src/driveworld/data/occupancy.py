@@ -217,7 +217,11 @@ def resample_majority(sem: np.ndarray, out_shape: tuple[int, int, int], free: in
     out_shape = tuple(int(s) for s in out_shape)
     if sem.shape == out_shape:
         return sem.astype(np.int64)
-    blocks = _blocks(sem, out_shape)
+    return _majority(_blocks(sem, out_shape), free, num_classes).reshape(out_shape)
+
+
+def _majority(blocks: np.ndarray, free: int, num_classes: int) -> np.ndarray:
+    """(k, n) class ids of each block's fine voxels -> (n,) int64 winners (see ``resample_majority``)."""
     lo, hi = blocks.min(axis=0), blocks.max(axis=0)
     winner = lo.astype(np.int64)  # a block of one class (most of them: free air, road) is that class
     mixed = np.flatnonzero(lo != hi)  # only these need counting (14 % of the blocks of a small world's frame)
@@ -228,7 +232,7 @@ def resample_majority(sem: np.ndarray, out_shape: tuple[int, int, int], free: in
         best = counts.argmax(axis=1)  # argmax returns the first maximum: the lowest class id wins ties
         best[counts.max(axis=1) == 0] = free
         winner[mixed] = best
-    return winner.reshape(out_shape)
+    return winner
 
 
 def resample_mask(mask: np.ndarray, out_shape: tuple[int, int, int], rule: str = "any") -> np.ndarray:
@@ -247,8 +251,12 @@ def resample_flow(flow: np.ndarray, sem: np.ndarray, coarse: np.ndarray) -> np.n
     """(X, Y, Z, 2) flow -> coarse grid: the mean over the fine voxels whose class is the coarse voxel's."""
     if flow.shape[:3] == coarse.shape:
         return flow.astype(np.float32)
+    return _flow_mean(flow, _blocks(np.asarray(sem), coarse.shape), coarse)
+
+
+def _flow_mean(flow: np.ndarray, sem_blocks: np.ndarray, coarse: np.ndarray) -> np.ndarray:
     out_shape = coarse.shape
-    match = _blocks(np.asarray(sem), out_shape) == coarse.reshape(1, -1)  # (k, n_coarse)
+    match = sem_blocks == coarse.reshape(1, -1)  # (k, n_coarse)
     support = np.maximum(match.sum(axis=0), 1)
     flow = np.asarray(flow, dtype=np.float32)
     # summed in float64 (as a weighted bincount sums), then divided by the number of matching voxels
@@ -262,8 +270,9 @@ def resample(labels: OccLabels, out_shape: tuple[int, int, int], mask_rule: str 
     out_shape = tuple(int(s) for s in out_shape)
     if labels.semantics.shape == out_shape:
         return labels
-    coarse = resample_majority(labels.semantics, out_shape)
-    flow = resample_flow(labels.flow, labels.semantics, coarse) if labels.flow is not None else None
+    sem_blocks = _blocks(np.asarray(labels.semantics), out_shape)  # shared by the majority and the flow mean
+    coarse = _majority(sem_blocks, FREE, NUM_OCC_CLASSES).reshape(out_shape)
+    flow = _flow_mean(labels.flow, sem_blocks, coarse) if labels.flow is not None else None
     return OccLabels(coarse, resample_mask(labels.mask_lidar, out_shape, mask_rule),
                      resample_mask(labels.mask_camera, out_shape, mask_rule), flow, labels.grid.resampled(out_shape))
 
