@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 import yaml
 
+from driveworld.data.cache import DEFAULT_MB as LABEL_CACHE_MB
 from driveworld.models.build import WorldModelConfig, preset
 from driveworld.models.downstream import DownstreamConfig
 
@@ -58,7 +59,7 @@ class DataConfig:
     # MB of resampled occupancy labels each loading process keeps (data.cache.LabelCache): at stride 1 a keyframe
     # is in T + L clips, so this saves up to T + L - 1 of every T + L label reads; 0 turns it off. 512 MB holds a
     # small world's train split at the cpu preset's 100 x 100 x 8 grid (~0.9 MB a keyframe, flow included).
-    label_cache_mb: float = 512.0
+    label_cache_mb: float = LABEL_CACHE_MB
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.num_workers < 0 or self.stride < 1:

@@ -19,6 +19,8 @@ import numpy as np
 
 from driveworld.data.occupancy import OccLabels
 
+DEFAULT_MB = 512.0  # data.label_cache_mb's default; see config.DataConfig
+
 
 def _freeze(array: np.ndarray | None) -> np.ndarray | None:
     if array is not None:

@@ -49,7 +49,7 @@ from torch.utils.data import Dataset
 
 from driveworld import keys
 from driveworld.data import DataError
-from driveworld.data.cache import LabelCache
+from driveworld.data.cache import DEFAULT_MB, LabelCache
 from driveworld.data.index import RIGID_TOL, ClipIndex, rigid_deviation
 from driveworld.data.maps import DEFAULT_RANGE, rasterizer
 from driveworld.data.occupancy import OCC_READERS, OccLabels, resample
@@ -79,7 +79,7 @@ class ClipDataset(Dataset):
                  augment: bool = False, on_error: str = "raise", map_size: tuple[int, int] | None = None,
                  map_range: tuple[float, float, float, float] = DEFAULT_RANGE, max_boxes: int = 128,
                  flow: bool = True, require_can: bool = False, split: str | None = None, seed: int = 0,
-                 dataroot: Path | None = None, label_cache_mb: float = 512) -> None:
+                 dataroot: Path | None = None, label_cache_mb: float = DEFAULT_MB) -> None:
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error {on_error!r} must be 'raise' or 'skip'")
         if T < 1 or L < 0 or stride < 1 or max_boxes < 1:
