@@ -10,6 +10,7 @@ averaged over the batch and the voxels (cells) of each frame. ``LossConfig`` hol
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -48,6 +49,10 @@ class LossConfig:
         the `cpu` encoder fitting 8 clips scores mIoU 0.083 against the prior's 0.087, and 0.186 with these
         weights). Occupancy networks weight their CE the same way (SurroundOcc, Occ3D's baselines). "none":
         unweighted CE.
+    action_scale: per-component divisors of the action error before its L1 (speed m/s, steering rad), so each
+        component is counted in units of its typical size, as MILE trains on normalised actions (its speed
+        normalisation is 5 m/s). (1, 1) counts raw units: a speed error of 1 m/s then weighs as much as a
+        steering error of 1 rad, ~57 degrees. The reported action L1 (``OccupancyEvaluator``) stays in raw units.
     """
 
     kl: float = 1.0
@@ -63,8 +68,13 @@ class LossConfig:
     visibility: Literal["ignore", "mask_camera", "mask_lidar"] = "mask_camera"
     class_weights: tuple[float, ...] | None = None
     class_weighting: Literal["none", "enet"] = "none"
+    action_scale: tuple[float, ...] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
+        self.action_scale = tuple(float(v) for v in self.action_scale)
+        if not self.action_scale or min(self.action_scale) <= 0.0:
+            raise ValueError(f"action_scale holds one positive divisor per action component (speed m/s, "
+                             f"steering rad), got {self.action_scale}")
         if self.visibility not in ("ignore", "mask_camera", "mask_lidar"):
             raise ValueError(f"visibility must be 'ignore', 'mask_camera' or 'mask_lidar', "
                              f"got {self.visibility!r}")
@@ -127,9 +137,15 @@ def occupancy_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor 
     return _frame_means(ce.view(target.shape), mask)
 
 
-def action_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(B, F, A) -> (F,) batch means of the L1 norm over the action components."""
-    return (pred.float() - target.float()).abs().sum(-1).mean(0)
+def action_l1(pred: torch.Tensor, target: torch.Tensor, scale: Sequence[float] | None = None) -> torch.Tensor:
+    """(B, F, A) -> (F,) batch means of the L1 norm over the action components, each error divided by its
+    ``scale`` (A,) entry where given (``LossConfig.action_scale``)."""
+    error = (pred.float() - target.float()).abs()
+    if scale is not None:
+        if len(scale) != error.shape[-1]:
+            raise ValueError(f"action_scale has {len(scale)} entries for {error.shape[-1]} action components")
+        error = error / error.new_tensor(scale)
+    return error.sum(-1).mean(0)
 
 
 def flow_l2(pred: torch.Tensor, batch: dict, mask: torch.Tensor | None) -> torch.Tensor:
@@ -204,7 +220,7 @@ def world_model_loss(outputs: dict, batch: dict, cfg: LossConfig, grid: BEVGrid)
     frames = slice(0, logits.shape[1])
     mask = _visibility(batch, cfg, frames)
     occ = occupancy_ce(logits, batch[keys.OCC][:, frames], mask, cfg.class_weights)
-    act = action_l1(outputs["action"], actions[:, frames])
+    act = action_l1(outputs["action"], actions[:, frames], cfg.action_scale)
     post, prior = outputs["posterior"], outputs["prior"]
     terms = {
         "kl": balanced_kl(post, prior, cfg.kl_balance, cfg.free_nats).mean(0).sum(),

@@ -41,3 +41,36 @@ def test_prior_is_exact_for_identical_frames_and_not_for_different_ones():
     assert prior_scores(FakeClips([0, 1], [a, a]))["prior_occ_iou_t0"] == 1.0
     different = prior_scores(FakeClips([0, 1], [a, b]))  # one prior cannot be right for both frames
     assert different["prior_occ_iou_t0"] < 1.0 and different["prior_occ_miou_t0"] < 1.0
+
+
+def test_gradient_norms_follow_the_loss_weights_and_the_graph():
+    import dataclasses
+
+    import pytest
+
+    from driveworld.experiment.diagnose import gradient_norms
+    from driveworld.models.build import build_occ_pretrain_model, build_world_model, preset
+    from tests.models.conftest import make_batch
+
+    cfg = preset("debug")
+    batch = make_batch(cfg)
+
+    def norms(loss):
+        torch.manual_seed(0)
+        model = build_world_model(dataclasses.replace(cfg, loss=loss))
+        torch.manual_seed(1)  # the same posterior samples and SSP frame in both models
+        return gradient_norms(model.train(), [batch])
+
+    base = norms(cfg.loss)
+    assert {"kl", "occ", "occ_future", "action", "action_future"} <= set(base) and "kl_raw" not in base
+    assert base["occ"]["encoder"] > 0 and base["action"]["mssm"] > 0
+    assert base["occ"]["policy"] == 0.0  # the policy does not decode occupancy
+    assert base["action"]["occupancy_head"] == 0.0
+    scaled = norms(dataclasses.replace(cfg.loss, kl=0.1, action_scale=(5.0, 5.0)))
+    for module, value in base["kl"].items():
+        assert scaled["kl"][module] == pytest.approx(0.1 * value, rel=1e-4, abs=1e-8)
+    for module, value in base["action"].items():
+        assert scaled["action"][module] == pytest.approx(value / 5.0, rel=1e-4, abs=1e-8)
+    assert scaled["occ"] == pytest.approx(base["occ"], rel=1e-4)
+    with pytest.raises(TypeError, match="objective=driveworld"):
+        gradient_norms(build_occ_pretrain_model(cfg), [batch])

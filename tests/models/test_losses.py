@@ -3,7 +3,7 @@ import torch
 
 from driveworld import keys
 from driveworld.classes import FREE, OCC
-from driveworld.losses import LossConfig, balanced_kl, motion_targets, occupancy_ce
+from driveworld.losses import LossConfig, action_l1, balanced_kl, motion_targets, occupancy_ce
 from driveworld.models.mssm import Gaussian
 from driveworld.models.view_transform import BEVGrid
 
@@ -68,3 +68,20 @@ def test_enet_class_weights_favour_rare_classes_and_keep_the_mean_weight_at_one(
         enet_class_weights([0, 0])
     with pytest.raises(ValueError, match="class_weighting"):
         LossConfig(class_weighting="median")
+
+
+def test_action_l1_counts_each_component_in_units_of_its_scale():
+    pred = torch.tensor([[[12.0, 0.1], [10.0, -0.2]]])  # (B=1, F=2, speed m/s / steering rad)
+    target = torch.tensor([[[10.0, 0.0], [10.0, 0.0]]])
+    torch.testing.assert_close(action_l1(pred, target), torch.tensor([2.1, 0.2]))
+    torch.testing.assert_close(action_l1(pred, target, (5.0, 0.5)), torch.tensor([0.4 + 0.2, 0.4]))
+    with pytest.raises(ValueError, match="3 entries for 2 action components"):
+        action_l1(pred, target, (1.0, 1.0, 1.0))
+
+
+def test_action_scale_is_validated_and_read_as_floats():
+    assert LossConfig(action_scale=[5, 1]).action_scale == (5.0, 1.0)
+    with pytest.raises(ValueError, match="action_scale"):
+        LossConfig(action_scale=(5.0, 0.0))
+    with pytest.raises(ValueError, match="action_scale"):
+        LossConfig(action_scale=())

@@ -17,6 +17,14 @@ measures it: the run's latest checkpoint and the label prior (fitted on every 4t
 
     python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --score-run runs/pre \
         --split train --every 4
+
+Which loss term trains which module? ``--grad-norms`` prints, for each weighted term of Eq. 3, the L2 norm of its
+gradient in each top-level module, averaged over one clip of each of ``--clips`` train scenes (in train mode, no
+augmentation): from ``--score-run RUN``'s latest checkpoint, or from the initialisation of ``--preset`` and
+``--set``. AdamW normalises each parameter's step by its gradient's running size, so a term whose gradient in
+the shared encoder is several times another's sets the encoder's direction (docs/results/pretrain.md, Run 6):
+
+    python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --grad-norms --score-run runs/pre
 """
 
 from __future__ import annotations
@@ -117,6 +125,51 @@ def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict
             **{f"prior_{k[len('majority_'):]}": v for k, v in prior.items() if k.startswith("majority_")}}
 
 
+def gradient_norms(model: torch.nn.Module, batches: Sequence[dict]) -> dict[str, dict[str, float]]:
+    """{term: {module: norm}}: for each weighted term of the world model's loss (Eq. 3, ``LossConfig`` weights;
+    ``kl_raw``, a monitor, is left out), the L2 norm of its gradient in the parameters of each top-level module
+    of ``model`` (a ``DriveWorld``), averaged over ``batches``. The model's mode is left as it is."""
+    from driveworld.losses import world_model_loss
+
+    if not hasattr(model, "loss_cfg") or not hasattr(model, "grid"):
+        raise TypeError(f"gradient_norms needs the DriveWorld world model (objective=driveworld), "
+                        f"got {type(model).__name__}")
+    modules = {name: [p for p in m.parameters() if p.requires_grad] for name, m in model.named_children()}
+    modules = {name: params for name, params in modules.items() if params}
+    flat = [p for params in modules.values() for p in params]
+    sums: dict[str, dict[str, float]] = {}
+    for batch in batches:
+        _, terms = world_model_loss(model.predict(batch), batch, model.loss_cfg, model.grid)
+        for name, value in terms.items():
+            if name == "kl_raw":
+                continue
+            grads = iter(torch.autograd.grad(getattr(model.loss_cfg, name) * value, flat, retain_graph=True,
+                                             allow_unused=True))
+            row = sums.setdefault(name, dict.fromkeys(modules, 0.0))
+            for module, params in modules.items():
+                sq = sum(float(g.float().pow(2).sum()) for g in (next(grads) for _ in params) if g is not None)
+                row[module] += sq ** 0.5 / len(batches)
+    return sums
+
+
+def grad_norms_of(index: str, clips: int, run: str | None, preset: str, overrides: Sequence[str]) -> dict:
+    """``gradient_norms`` of ``run``'s latest checkpoint (or of a fresh ``preset`` model) on one train clip of
+    each of the first ``clips`` scenes of ``index``."""
+    from driveworld.data.collate import collate_clips
+    from driveworld.pretrain import build_model, default_dataset_factory
+
+    data = [f"data.root={index}", "data.augment=false", "data.extra_train=[]"]
+    if run:
+        cfg, model = _load_run(Path(run), [*data, *overrides])
+    else:
+        cfg = apply_overrides(run_preset(preset), [*data, *overrides])
+        model = build_model(cfg)
+    dataset = default_dataset_factory(cfg, "train")
+    chosen = one_clip_per_scene(dataset, clips)
+    torch.manual_seed(cfg.train.seed)
+    return gradient_norms(model.train(), [collate_clips([dataset[i]]) for i in chosen])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from driveworld.pretrain import default_dataset_factory, run_pretrain
 
@@ -131,7 +184,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--score-run", help="train nothing: score this pre-training run and the prior on --split")
     p.add_argument("--split", default="train", choices=("train", "val"))
     p.add_argument("--every", type=int, default=1, help="with --score-run: every k-th clip of the split")
+    p.add_argument("--grad-norms", action="store_true", help="train nothing: each loss term's gradient norm per "
+                   "module, of --score-run's checkpoint or of a fresh --preset model")
     args = p.parse_args(argv)
+    if args.grad_norms:
+        norms = grad_norms_of(args.index, args.clips, args.score_run, args.preset, args.set)
+        modules = list(next(iter(norms.values())))
+        print("| term | " + " | ".join(modules) + " |")
+        print("|---" * (len(modules) + 1) + "|")
+        for term, row in norms.items():
+            print(f"| {term} | " + " | ".join(f"{row[m]:.3g}" for m in modules) + " |")
+        return 0
     if args.score_run:
         result = score_split(args.score_run, args.index, args.split, args.every)
         print(json.dumps({k: v for k, v in result.items() if "IoU_" not in k}, indent=1))
