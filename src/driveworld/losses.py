@@ -53,6 +53,11 @@ class LossConfig:
         component is counted in units of its typical size, as MILE trains on normalised actions (its speed
         normalisation is 5 m/s). (1, 1) counts raw units: a speed error of 1 m/s then weighs as much as a
         steering error of 1 rad, ~57 degrees. The reported action L1 (``OccupancyEvaluator``) stays in raw units.
+
+    Defaults: Eq. 3's unit weights for its terms (``kl``, ``occ``, ``action`` and their future parts) and raw action
+    units. The speed error then sends the shared encoder ~4x occupancy's gradient, but MILE's balance
+    (``action_scale=(5, 1)``, ``kl=0.1``) did not make occupancy learn faster on our world
+    (docs/results/pretrain.md, Run 6), so the defaults stay as the paper has them.
     """
 
     kl: float = 1.0
