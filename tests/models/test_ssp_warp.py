@@ -82,3 +82,37 @@ def test_warp_needs_poses_and_ssp(debug_cfg, synthetic_batch):
         warped.train().predict(batch)
     with pytest.raises(ValueError, match="ssp_warp"):
         dataclasses.replace(debug_cfg, ssp=False, ssp_warp=True)
+
+
+def test_ssp_frame_own_trains_with_the_eval_frames(debug_cfg):
+    torch.manual_seed(0)
+    model = build_world_model(dataclasses.replace(debug_cfg, ssp_frame="own"))
+    ny, nx = debug_cfg.grid.ny, debug_cfg.grid.nx
+    c = model.ssp.fuse.out_channels
+    bev = torch.randn(2, 3, c, ny, nx)
+    total = 5
+    model.eval()
+    expected = model._static(bev, total)
+    # training mode for the world model, BatchNorm of z in eval mode: only the choice of frame can differ
+    model.train()
+    model.ssp.eval()
+    own = model._static(bev, total)
+    torch.testing.assert_close(own, expected)
+    # every observed frame reads its own b', every imagined frame the latest observed one
+    torch.testing.assert_close(own[:, :3], model.ssp(bev.flatten(0, 1)).view(bev.shape))
+    for k in range(3, total):
+        torch.testing.assert_close(own[:, k], own[:, 2])
+    # the paper's default shares one random frame's b^ across the whole clip
+    model.ssp.frame = "random"
+    shared = model._static(bev, total)
+    assert all(torch.equal(shared[:, k], shared[:, 0]) for k in range(total))
+    assert not torch.allclose(shared, own)
+
+
+def test_ssp_frame_is_validated(debug_cfg):
+    with pytest.raises(ValueError, match="ssp_frame"):
+        dataclasses.replace(debug_cfg, ssp_frame="nearest")
+    with pytest.raises(ValueError, match="ssp_frame='own'"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_frame="own")
+    with pytest.raises(ValueError, match="ssp_frame='own'"):
+        dataclasses.replace(debug_cfg, ssp_warp=True, ssp_frame="own")

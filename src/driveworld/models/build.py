@@ -94,6 +94,10 @@ class WorldModelConfig:
     # Warp SSP's random frame b' into each decoded frame with the ego poses (training only). The paper
     # (Sec. 3.1) opts not to warp; this is an opt-in deviation, see docs/results/pretrain.md.
     ssp_warp: bool = False
+    # Which BEV each decoded frame's b^ comes from in training: "random", one random observed frame per clip
+    # (Sec. 3.1, the default), or "own", each observed frame its own and each imagined frame the latest
+    # observed one, which is the eval path. "own" is an opt-in deviation, see docs/results/pretrain.md.
+    ssp_frame: Literal["random", "own"] = "random"
     dmb: bool = True
     mln: bool = True
     task_prompt: bool = True
@@ -111,6 +115,11 @@ class WorldModelConfig:
                              "dmb=False, mln=False")
         if self.ssp_warp and not self.ssp:
             raise ValueError("ssp_warp warps Static Scene Propagation's b': it needs ssp=True")
+        if self.ssp_frame not in ("random", "own"):
+            raise ValueError(f"ssp_frame must be 'random' (Sec. 3.1) or 'own', got {self.ssp_frame!r}")
+        if self.ssp_frame == "own" and (not self.ssp or self.ssp_warp):
+            raise ValueError("ssp_frame='own' decodes each frame with its own b^ (the eval path): it needs "
+                             "ssp=True, and ssp_warp=False since the warp would be the identity")
         if self.encoder.view_transform not in ("lss", "bevformer"):
             raise ValueError(f"encoder.view_transform must be 'lss' or 'bevformer', "
                              f"got {self.encoder.view_transform!r}")
@@ -171,7 +180,7 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
         grid=cfg.grid,
         loss=cfg.loss,
-        ssp=StaticScenePropagation(c, warp=cfg.ssp_warp) if cfg.ssp else None,
+        ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame) if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         prompt=_build_prompt(cfg),
         seed=cfg.seed,

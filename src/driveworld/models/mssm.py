@@ -67,11 +67,17 @@ class StaticScenePropagation(nn.Module):
     (B, C, Y, X) -> (B, C, Y, X), concatenated channel-wise and mixed by a 1x1 conv so that the occupancy
     decoder reads C channels whether SSP is on or off. No warping between frames, as in the paper, unless
     ``warp`` (a flag the world model reads: it resamples b^ into each decoded frame's ego frame in training).
+    ``frame`` (also read by the world model): "random" draws b' from one random observed frame per clip in
+    training, as the paper; "own" gives every decoded frame the b' it gets in eval (its own, or the latest
+    observed one for imagined frames).
     """
 
-    def __init__(self, channels: int, warp: bool = False) -> None:
+    def __init__(self, channels: int, warp: bool = False, frame: str = "random") -> None:
         super().__init__()
+        if frame not in ("random", "own"):
+            raise ValueError(f"StaticScenePropagation frame must be 'random' or 'own', got {frame!r}")
         self.warp = warp
+        self.frame = frame
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

@@ -12,7 +12,8 @@ The policy's action enters the next prior detached: the policy learns from the a
 Propagation reads one random observed frame per clip in training (drawn from ``frame_generator``); in eval it
 reads the latest observed frame, so predictions are causal and ``observe_stream`` (one frame at a time)
 reproduces the clip path. ``model.ssp_warp`` (off by default, as the paper) warps the training frame's b^ into
-each decoded frame with the ego poses. Task prompts "occupancy_current" / "occupancy_future" condition the
+each decoded frame with the ego poses; ``model.ssp_frame=own`` (also off by default) trains with eval's choice of
+frame. Task prompts "occupancy_current" / "occupancy_future" condition the
 decoder BEV of observed / imagined frames.
 """
 
@@ -124,12 +125,12 @@ class DriveWorld(nn.Module):
         resampled into the ego frame of the observed frame each decoded frame is aligned with in eval (its
         own, or the latest observed one for imagined frames), using ego2global (B, T + L, 4, 4) of the
         observed frames only. Eval is unchanged: it reads each frame's own BEV, for which the warp is the
-        identity."""
+        identity. With ``ssp.frame == "own"`` training reads b^ as eval does."""
         if self.ssp is None:
             return None
         b, t = bev.shape[:2]
         latest = torch.arange(total, device=bev.device).clamp(max=t - 1)
-        if self.training:
+        if self.training and self.ssp.frame == "random":
             rows = torch.arange(b, device=bev.device)
             pick = torch.randint(0, t, (b,), generator=self.frame_generator).to(bev.device)
             static = self.ssp(bev[rows, pick])
