@@ -23,7 +23,7 @@ from driveworld.models.bev_net import BEVResNet
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.memory import VelocityHead
-from driveworld.models.mssm import MSSM, StaticScenePropagation
+from driveworld.models.mssm import MSSM, SSP_FRAMES, StaticScenePropagation
 from driveworld.models.neck import FPNNeck
 from driveworld.models.occ_pretrain import OccupancyPretrainModel
 from driveworld.models.prompt import TaskPrompt
@@ -115,8 +115,8 @@ class WorldModelConfig:
                              "dmb=False, mln=False")
         if self.ssp_warp and not self.ssp:
             raise ValueError("ssp_warp warps Static Scene Propagation's b': it needs ssp=True")
-        if self.ssp_frame not in ("random", "own"):
-            raise ValueError(f"ssp_frame must be 'random' (Sec. 3.1) or 'own', got {self.ssp_frame!r}")
+        if self.ssp_frame not in SSP_FRAMES:
+            raise ValueError(f"ssp_frame must be one of {SSP_FRAMES} ('random' is Sec. 3.1), got {self.ssp_frame!r}")
         if self.ssp_frame == "own" and (not self.ssp or self.ssp_warp):
             raise ValueError("ssp_frame='own' decodes each frame with its own b^ (the eval path): it needs "
                              "ssp=True, and ssp_warp=False since the warp would be the identity")

@@ -60,6 +60,10 @@ class ObservationEncoder(nn.Module):
         return self.net(bev)
 
 
+# Where Static Scene Propagation's b' comes from in training (``StaticScenePropagation.frame``).
+SSP_FRAMES = ("random", "own")
+
+
 class StaticScenePropagation(nn.Module):
     """Spatial-aware latent statics b^ = z(b') and their channel-wise combination with the state BEV.
 
@@ -74,8 +78,8 @@ class StaticScenePropagation(nn.Module):
 
     def __init__(self, channels: int, warp: bool = False, frame: str = "random") -> None:
         super().__init__()
-        if frame not in ("random", "own"):
-            raise ValueError(f"StaticScenePropagation frame must be 'random' or 'own', got {frame!r}")
+        if frame not in SSP_FRAMES:
+            raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
         self.warp = warp
         self.frame = frame
         self.z = nn.Sequential(
