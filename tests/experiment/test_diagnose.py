@@ -74,3 +74,27 @@ def test_gradient_norms_follow_the_loss_weights_and_the_graph():
     assert scaled["occ"] == pytest.approx(base["occ"], rel=1e-4)
     with pytest.raises(TypeError, match="objective=driveworld"):
         gradient_norms(build_occ_pretrain_model(cfg), [batch])
+
+
+def test_occupancy_gradient_paths_split_the_encoder_gradient():
+    import dataclasses
+    import math
+
+    import pytest
+
+    from driveworld.experiment.diagnose import occupancy_gradient_paths
+    from driveworld.models.build import build_world_model, preset
+    from tests.models.conftest import make_batch
+
+    cfg = preset("debug")
+    batch = make_batch(cfg)
+    torch.manual_seed(0)
+    paths = occupancy_gradient_paths(build_world_model(cfg).train(), [batch])
+    assert paths["norm_static"] > 0 and paths["norm_latent"] > 0
+    # the full gradient is the sum of the two paths': |a + b|^2 = |a|^2 + |b|^2 + 2 |a| |b| cos(a, b)
+    s, lat = paths["norm_static"], paths["norm_latent"]
+    expected = math.sqrt(s * s + lat * lat + 2 * s * lat * paths["cos_static_latent"])
+    assert paths["norm_both"] == pytest.approx(expected, rel=1e-3)
+    assert -1.0 <= paths["cos_static_latent"] < 0.999
+    with pytest.raises(TypeError, match="model.ssp=true"):
+        occupancy_gradient_paths(build_world_model(dataclasses.replace(cfg, ssp=False)), [batch])

@@ -116,3 +116,47 @@ def test_ssp_frame_is_validated(debug_cfg):
         dataclasses.replace(debug_cfg, ssp=False, ssp_frame="own")
     with pytest.raises(ValueError, match="ssp_frame='own'"):
         dataclasses.replace(debug_cfg, ssp_warp=True, ssp_frame="own")
+
+
+def test_ssp_residual_adds_an_identity_path(debug_cfg):
+    torch.manual_seed(0)
+    plain = build_world_model(debug_cfg).ssp
+    residual = build_world_model(dataclasses.replace(debug_cfg, ssp_residual=True)).ssp
+    # the same parameters, so checkpoints of either form hold the same keys
+    assert [n for n, _ in plain.named_parameters()] == [n for n, _ in residual.named_parameters()]
+    residual.load_state_dict(plain.state_dict())
+    plain.eval()
+    residual.eval()
+    bev = torch.randn(2, plain.fuse.out_channels, debug_cfg.grid.ny, debug_cfg.grid.nx)
+    torch.testing.assert_close(residual(bev), bev + plain(bev))
+    with torch.no_grad():
+        residual.z[-1].weight.zero_()
+        residual.z[-1].bias.zero_()
+    torch.testing.assert_close(residual(bev), bev)  # z' = 0: b^ is b' itself
+    with pytest.raises(ValueError, match="ssp_residual"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_residual=True)
+
+
+def test_decode_state_false_decodes_from_static_scene_propagation_alone(debug_cfg, synthetic_batch):
+    cfg = dataclasses.replace(debug_cfg, decode_state=False, ssp_frame="own")
+    torch.manual_seed(0)
+    model = build_world_model(cfg).eval()
+    batch = synthetic_batch(cfg)
+    other = dict(batch, **{keys.ACTIONS: batch[keys.ACTIONS] + 1.0})  # a different latent, the same images
+    with torch.no_grad():
+        out, out_other = model.predict(batch), model.predict(other)
+    assert not torch.allclose(out["action"], out_other["action"])  # the latent did change
+    torch.testing.assert_close(out["occupancy"], out_other["occupancy"])
+    # with the state BEV, the same change of latent reaches the occupancy
+    full = build_world_model(dataclasses.replace(cfg, decode_state=True)).eval()
+    full.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(full.predict(batch)["occupancy"], full.predict(other)["occupancy"])
+    model.train()
+    loss, _ = model(batch)
+    loss.backward()
+    assert all(p.grad is None for p in model.state_decoder.parameters())
+    assert model.ssp.z[0].weight.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.encoder.parameters())
+    with pytest.raises(ValueError, match="decode_state"):
+        dataclasses.replace(debug_cfg, ssp=False, decode_state=False)

@@ -25,6 +25,13 @@ augmentation): from ``--score-run RUN``'s latest checkpoint, or from the initial
 the shared encoder is several times another's sets the encoder's direction (docs/results/pretrain.md, Run 6):
 
     python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --grad-norms --score-run runs/pre
+
+Which path carries occupancy's gradient into the encoder? ``--grad-paths`` splits the encoder's gradient of the
+occupancy terms (occ + occ_future) by the way it leaves the BEV b_t (Sec. 3.1-3.2): through Static Scene
+Propagation (b^ = z(b'), the MSSM's input detached), through the latent state (x_t -> s_t -> m(h~, s), SSP's
+input detached), and both; with the norm of each and the cosine between them (docs/results/pretrain.md, Run 10):
+
+    python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --grad-paths --score-run runs/pre
 """
 
 from __future__ import annotations
@@ -152,9 +159,56 @@ def gradient_norms(model: torch.nn.Module, batches: Sequence[dict]) -> dict[str,
     return sums
 
 
-def grad_norms_of(index: str, clips: int, run: str | None, preset: str, overrides: Sequence[str]) -> dict:
-    """``gradient_norms`` of ``run``'s latest checkpoint (or of a fresh ``preset`` model) on one train clip of
-    each of the first ``clips`` scenes of ``index``."""
+OCCUPANCY_TERMS = ("occ", "occ_future")
+
+
+def occupancy_gradient_paths(model: torch.nn.Module, batches: Sequence[dict]) -> dict[str, float]:
+    """The encoder's gradient of the weighted occupancy terms, split by path, averaged over ``batches``.
+
+    Three forward passes per batch with the same random draws: ``both`` (the model as it is), ``static`` (the
+    BEV reaches occupancy only through Static Scene Propagation: the inputs of the MSSM's observation encoder
+    and of the velocity head are detached) and ``latent`` (only through x_t and the state decoder m: SSP's input
+    is detached). Returns the L2 norm of each (``norm_<path>``) and the cosines between them (``cos_<a>_<b>``).
+    ``both`` is the sum of the other two. Needs a ``DriveWorld`` with SSP."""
+    from driveworld.losses import world_model_loss
+
+    if getattr(model, "ssp", None) is None or not hasattr(model, "mssm"):
+        raise TypeError(f"occupancy_gradient_paths needs the DriveWorld world model with SSP (model.ssp=true), "
+                        f"got {type(model).__name__}")
+    params = [p for p in model.encoder.parameters() if p.requires_grad]
+    cut = {"both": [], "static": [model.mssm.embed, model.velocity_head], "latent": [model.ssp]}
+    sums: dict[str, float] = {}
+
+    def detach_input(_module, args):
+        return tuple(a.detach() for a in args)
+
+    for batch in batches:
+        flat = {}
+        frames = model.frame_generator.get_state()
+        for path, modules in cut.items():
+            hooks = [m.register_forward_pre_hook(detach_input) for m in modules if m is not None]
+            try:
+                torch.manual_seed(0)
+                model.frame_generator.set_state(frames)  # the same SSP frame draw in every pass
+                _, terms = world_model_loss(model.predict(batch), batch, model.loss_cfg, model.grid)
+            finally:
+                for hook in hooks:
+                    hook.remove()
+            loss = sum(getattr(model.loss_cfg, t) * terms[t] for t in OCCUPANCY_TERMS if t in terms)
+            grads = torch.autograd.grad(loss, params, allow_unused=True)
+            flat[path] = torch.cat([(torch.zeros_like(p) if g is None else g).double().flatten()
+                                    for p, g in zip(params, grads, strict=True)])
+        for path, g in flat.items():
+            sums[f"norm_{path}"] = sums.get(f"norm_{path}", 0.0) + float(g.norm()) / len(batches)
+        for a, b in (("static", "latent"), ("both", "static"), ("both", "latent")):
+            cos = float(torch.nn.functional.cosine_similarity(flat[a], flat[b], dim=0))
+            sums[f"cos_{a}_{b}"] = sums.get(f"cos_{a}_{b}", 0.0) + cos / len(batches)
+    return sums
+
+
+def _model_and_clips(index: str, clips: int, run: str | None, preset: str, overrides: Sequence[str]) -> tuple:
+    """``run``'s latest checkpoint (or a fresh ``preset`` model) in train mode, and one collated train clip of
+    each of the first ``clips`` scenes of ``index``, without augmentation."""
     from driveworld.data.collate import collate_clips
     from driveworld.pretrain import build_model, default_dataset_factory
 
@@ -167,7 +221,7 @@ def grad_norms_of(index: str, clips: int, run: str | None, preset: str, override
     dataset = default_dataset_factory(cfg, "train")
     chosen = one_clip_per_scene(dataset, clips)
     torch.manual_seed(cfg.train.seed)
-    return gradient_norms(model.train(), [collate_clips([dataset[i]]) for i in chosen])
+    return model.train(), [collate_clips([dataset[i]]) for i in chosen]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -186,9 +240,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--every", type=int, default=1, help="with --score-run: every k-th clip of the split")
     p.add_argument("--grad-norms", action="store_true", help="train nothing: each loss term's gradient norm per "
                    "module, of --score-run's checkpoint or of a fresh --preset model")
+    p.add_argument("--grad-paths", action="store_true", help="train nothing: the encoder's occupancy gradient "
+                   "through SSP and through the latent state, of --score-run's checkpoint or a fresh --preset model")
     args = p.parse_args(argv)
+    if args.grad_paths:
+        paths = occupancy_gradient_paths(*_model_and_clips(args.index, args.clips, args.score_run, args.preset,
+                                                           args.set))
+        print(json.dumps(paths, indent=1))
+        return 0
     if args.grad_norms:
-        norms = grad_norms_of(args.index, args.clips, args.score_run, args.preset, args.set)
+        norms = gradient_norms(*_model_and_clips(args.index, args.clips, args.score_run, args.preset, args.set))
         modules = list(next(iter(norms.values())))
         print("| term | " + " | ".join(modules) + " |")
         print("|---" * (len(modules) + 1) + "|")

@@ -98,6 +98,12 @@ class WorldModelConfig:
     # (Sec. 3.1, the default), or "own", each observed frame its own and each imagined frame the latest
     # observed one, which is the eval path. "own" is an opt-in deviation, see docs/results/pretrain.md.
     ssp_frame: Literal["random", "own"] = "random"
+    # z of b^ = z(b') as a residual block, b' + z'(b'): an opt-in choice, see docs/results/pretrain.md Run 10.
+    ssp_residual: bool = False
+    # False: the occupancy decoder reads b^ (and the prompt) alone, a zero map in place of the state BEV m(h~, s).
+    # A diagnostic ablation, not in the paper: it asks what the state BEV costs or adds (docs/results/pretrain.md,
+    # Run 10). The latent still trains through the KL and the action L1.
+    decode_state: bool = True
     dmb: bool = True
     mln: bool = True
     task_prompt: bool = True
@@ -120,6 +126,11 @@ class WorldModelConfig:
         if self.ssp_frame == "own" and (not self.ssp or self.ssp_warp):
             raise ValueError("ssp_frame='own' decodes each frame with its own b^ (the eval path): it needs "
                              "ssp=True, and ssp_warp=False since the warp would be the identity")
+        if self.ssp_residual and not self.ssp:
+            raise ValueError("ssp_residual is the form of Static Scene Propagation's z: it needs ssp=True")
+        if not self.decode_state and not self.ssp:
+            raise ValueError("decode_state=False decodes occupancy from Static Scene Propagation's b^ alone: it "
+                             "needs ssp=True")
         if self.encoder.view_transform not in ("lss", "bevformer"):
             raise ValueError(f"encoder.view_transform must be 'lss' or 'bevformer', "
                              f"got {self.encoder.view_transform!r}")
@@ -180,10 +191,12 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
         grid=cfg.grid,
         loss=cfg.loss,
-        ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame) if cfg.ssp else None,
+        ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
+                                    residual=cfg.ssp_residual) if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         prompt=_build_prompt(cfg),
         seed=cfg.seed,
+        decode_state=cfg.decode_state,
     )
 
 

@@ -73,15 +73,17 @@ class StaticScenePropagation(nn.Module):
     ``warp`` (a flag the world model reads: it resamples b^ into each decoded frame's ego frame in training).
     ``frame`` (also read by the world model): "random" draws b' from one random observed frame per clip in
     training, as the paper; "own" gives every decoded frame the b' it gets in eval (its own, or the latest
-    observed one for imagined frames).
+    observed one for imagined frames). ``residual``: z(b') = b' + z'(b'), so that b' reaches the decoder
+    through an identity path as well as through the two convolutions z' (the paper leaves z's form open).
     """
 
-    def __init__(self, channels: int, warp: bool = False, frame: str = "random") -> None:
+    def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False) -> None:
         super().__init__()
         if frame not in SSP_FRAMES:
             raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
         self.warp = warp
         self.frame = frame
+        self.residual = residual
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),
@@ -91,7 +93,7 @@ class StaticScenePropagation(nn.Module):
         self.fuse = nn.Conv2d(2 * channels, channels, 1)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
-        return self.z(bev)
+        return bev + self.z(bev) if self.residual else self.z(bev)
 
     def combine(self, state_bev: torch.Tensor, static: torch.Tensor) -> torch.Tensor:
         return self.fuse(torch.cat([state_bev, static], dim=1))

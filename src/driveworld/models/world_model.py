@@ -54,15 +54,19 @@ class DriveWorld(nn.Module):
         velocity_head: v estimates for the MLN (required iff the MSSM has an MLN).
         prompt: task prompts, or None.
         seed: seed of ``frame_generator`` (checkpoint its state to resume SSP frame draws exactly).
+        decode_state: False decodes occupancy from b^ alone (a zero map for m(h~, s)): a diagnostic ablation.
     """
 
     def __init__(self, encoder: BEVEncoder, mssm: MSSM, state_decoder: AdaINBEVGenerator,
                  occupancy_head: OccupancyHead, policy: PolicyHead, grid: BEVGrid, loss: LossConfig,
                  ssp: StaticScenePropagation | None = None, velocity_head: VelocityHead | None = None,
-                 prompt: TaskPrompt | None = None, seed: int = 0) -> None:
+                 prompt: TaskPrompt | None = None, seed: int = 0, decode_state: bool = True) -> None:
         super().__init__()
         if (mssm.mln is None) != (velocity_head is None):
             raise ValueError("the MLN reads the velocity head's estimates: give both or neither")
+        if not decode_state and ssp is None:
+            raise ValueError("decode_state=False decodes occupancy from b^ alone: it needs Static Scene Propagation")
+        self.decode_state = decode_state
         self.encoder = encoder
         self.mssm = mssm
         self.state_decoder = state_decoder
@@ -107,7 +111,10 @@ class DriveWorld(nn.Module):
         """features (B, F, H + S), static b^ (B, F, C, Y, X); the first ``current`` frames are observed.
         Returns logits (B, F, K, X, Y, Z) and flow (B, F, 2, X, Y, Z) or None."""
         b, f = features.shape[:2]
-        bev = self.state_decoder(features.flatten(0, 1))
+        if self.decode_state:
+            bev = self.state_decoder(features.flatten(0, 1))
+        else:  # the same fuse as with m, fed zeros: only the state BEV's contribution is gone
+            bev = static.new_zeros(static.flatten(0, 1).shape)
         if static is not None:
             bev = self.ssp.combine(bev, static.flatten(0, 1))
         if self.prompt is not None:
