@@ -160,3 +160,34 @@ def test_decode_state_false_decodes_from_static_scene_propagation_alone(debug_cf
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.encoder.parameters())
     with pytest.raises(ValueError, match="decode_state"):
         dataclasses.replace(debug_cfg, ssp=False, decode_state=False)
+
+
+def test_world_model_reduces_to_the_single_frame_baseline(debug_cfg, synthetic_batch):
+    """With the state BEV off, a residual z whose branch is zero and a fuse that passes b^ through, DriveWorld's
+    observed frames are decoded exactly as the single-frame baseline decodes them: the two objectives share the
+    encoder, the decoder l and the prompt, so their comparison (docs/results/pretrain.md) is like for like."""
+    from driveworld.models.build import build_occ_pretrain_model
+
+    cfg = dataclasses.replace(debug_cfg, decode_state=False, ssp_residual=True, ssp_frame="own")
+    torch.manual_seed(0)
+    world = build_world_model(cfg).eval()
+    single = build_occ_pretrain_model(cfg).eval()
+    shared = {k: v for k, v in world.state_dict().items() if k.split(".")[0] in ("encoder", "occupancy_head", "prompt")}
+    single.load_state_dict(shared)
+    with torch.no_grad():
+        world.ssp.z[-1].weight.zero_()
+        world.ssp.z[-1].bias.zero_()
+        c = world.ssp.fuse.out_channels
+        world.ssp.fuse.weight.zero_()
+        world.ssp.fuse.weight[:, c:, 0, 0] = torch.eye(c)
+        world.ssp.fuse.bias.zero_()
+    batch = synthetic_batch(cfg)
+    t = batch[keys.IMAGES].shape[1]
+    with torch.no_grad():
+        ours, theirs = world.predict(batch), single.predict(batch)
+    torch.testing.assert_close(ours["occupancy"][:, :t], theirs["occupancy"])
+    # and the default world model does not reduce to it
+    default = build_world_model(debug_cfg).eval()
+    default.load_state_dict(world.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(default.predict(batch)["occupancy"][:, :t], theirs["occupancy"])
