@@ -158,6 +158,26 @@ def test_single_frame_occupancy_baseline(debug_cfg, synthetic_batch):
     assert world == {n for n, _ in model.named_parameters() if n.startswith("encoder.")}
 
 
+def test_objectives_and_ablation_rows_share_the_initial_weights_of_shared_modules(debug_cfg):
+    shared = ("encoder.", "occupancy_head.", "prompt.")
+
+    def weights(model):
+        return {n: p for n, p in model.state_dict().items() if n.startswith(shared)}
+
+    world = weights(_model(debug_cfg))
+    torch.manual_seed(0)
+    single = weights(build_occ_pretrain_model(debug_cfg))
+    rssm = weights(_model(dataclasses.replace(debug_cfg, latent="rssm", ssp=False, dmb=False, mln=False)))
+    assert world.keys() == single.keys() == rssm.keys() and any(n.startswith("prompt.") for n in world)
+    for other in (single, rssm):
+        for name, value in world.items():
+            torch.testing.assert_close(other[name], value, msg=name)
+    # the seed still decides them, and the modules only one objective has keep their own draws
+    assert not torch.equal(weights(_model(debug_cfg, seed=1))["occupancy_head.lift.weight"],
+                           world["occupancy_head.lift.weight"])
+    assert not torch.equal(_model(debug_cfg).mssm.prior[0].weight, _model(debug_cfg, seed=1).mssm.prior[0].weight)
+
+
 def test_bevformer_view_transform_trains(debug_cfg, synthetic_batch):
     encoder = dataclasses.replace(debug_cfg.encoder, view_transform="bevformer")
     cfg = dataclasses.replace(debug_cfg, encoder=encoder)

@@ -13,8 +13,13 @@ T = L = 4). The occupancy grid is whatever ``occ_size`` says; the data pipeline 
 
 from __future__ import annotations
 
+import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypeVar
+
+import torch
+from torch import nn
 
 from driveworld.classes import NUM_OCC_CLASSES
 from driveworld.losses import LossConfig
@@ -29,6 +34,8 @@ from driveworld.models.occ_pretrain import OccupancyPretrainModel
 from driveworld.models.prompt import TaskPrompt
 from driveworld.models.view_transform import BEVGrid, LiftSplatShoot, SpatialCrossAttention
 from driveworld.models.world_model import DriveWorld
+
+M = TypeVar("M", bound=nn.Module)
 
 
 @dataclass
@@ -176,6 +183,18 @@ def _build_occupancy_head(cfg: WorldModelConfig) -> OccupancyHead:
                          cfg.decoder.flow)
 
 
+def _shared(name: str, build: Callable[[], M]) -> M:
+    """``build()`` with torch's generator seeded from the global seed and ``name``, restored afterwards.
+
+    The modules both pre-training objectives share (encoder, occupancy decoder l, prompt) then start from the
+    same weights whichever objective or ablation switch builds them, and whatever was built before them, so a
+    comparison of objectives or ablation rows does not also compare initialisations (docs/results/pretrain.md,
+    Run 10)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed((torch.initial_seed() * 1_000_003 + zlib.crc32(name.encode())) % 2**63)
+        return build()
+
+
 def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
     c, bev_hw = cfg.encoder.channels, (cfg.grid.ny, cfg.grid.nx)
     m = cfg.mssm
@@ -183,18 +202,18 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
                 min_std=m.min_std, dmb=cfg.dmb, memory_size=m.memory_size, memory_heads=m.memory_heads,
                 mln=cfg.mln, num_objects=m.num_objects)
     return DriveWorld(
-        encoder=build_encoder(cfg.encoder, cfg.grid),
+        encoder=_shared("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
         mssm=mssm,
         state_decoder=AdaINBEVGenerator(mssm.feature_dim, cfg.decoder.channels, c, bev_hw,
                                         cfg.decoder.upsamples),
-        occupancy_head=_build_occupancy_head(cfg),
+        occupancy_head=_shared("occupancy_head", lambda: _build_occupancy_head(cfg)),
         policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
         grid=cfg.grid,
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
                                     residual=cfg.ssp_residual) if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
-        prompt=_build_prompt(cfg),
+        prompt=_shared("prompt", lambda: _build_prompt(cfg)),
         seed=cfg.seed,
         decode_state=cfg.decode_state,
     )
@@ -202,8 +221,9 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
 
 def build_occ_pretrain_model(cfg: WorldModelConfig) -> OccupancyPretrainModel:
     """The single-frame occupancy baseline on the same encoder, decoder and prompt settings."""
-    return OccupancyPretrainModel(build_encoder(cfg.encoder, cfg.grid), _build_occupancy_head(cfg), cfg.loss,
-                                  _build_prompt(cfg))
+    return OccupancyPretrainModel(_shared("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
+                                  _shared("occupancy_head", lambda: _build_occupancy_head(cfg)), cfg.loss,
+                                  _shared("prompt", lambda: _build_prompt(cfg)))
 
 
 def debug() -> WorldModelConfig:
