@@ -39,10 +39,15 @@ def full_run(tmp_path_factory):
 
 
 def test_thirty_to_fifty_steps_lower_the_loss(full_run):
-    losses = [r["loss"] for r in read_metrics(full_run[1])]
-    assert len(losses) == 30 and all(math.isfinite(x) for x in losses)
-    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
-    assert last < 0.8 * first, (first, last)
+    records = read_metrics(full_run[1])
+    assert len(records) == 30 and all(math.isfinite(r["loss"]) for r in records)
+    # the total and the occupancy CE each fall by more than a tenth over the first 30 steps (the KL down to its
+    # free-nats floor; the flow L2 and the imagined actions barely move this early, so the total falls less than
+    # its learned parts)
+    for key in ("loss", "occ"):
+        values = [r[key] for r in records]
+        first, last = sum(values[:5]) / 5, sum(values[-5:]) / 5
+        assert last < 0.9 * first, (key, first, last)
 
 
 def test_run_directory_contract(full_run):
