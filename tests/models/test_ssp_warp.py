@@ -1,4 +1,5 @@
-"""``model.ssp_warp``: Static Scene Propagation's b^ resampled into each decoded frame with the ego poses."""
+"""Static Scene Propagation's options: ``model.ssp_warp`` (b^ resampled into each decoded frame with the ego poses),
+``ssp_frame``, ``ssp_residual``, and the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
 
 import dataclasses
 import math

@@ -183,16 +183,22 @@ def _build_occupancy_head(cfg: WorldModelConfig) -> OccupancyHead:
                          cfg.decoder.flow)
 
 
-def _shared(name: str, build: Callable[[], M]) -> M:
-    """``build()`` with torch's generator seeded from the global seed and ``name``, restored afterwards.
-
-    The modules both pre-training objectives share (encoder, occupancy decoder l, prompt) then start from the
-    same weights whichever objective or ablation switch builds them, and whatever was built before them, so a
-    comparison of objectives or ablation rows does not also compare initialisations (docs/results/pretrain.md,
-    Run 10)."""
+def _seeded(name: str, build: Callable[[], M]) -> M:
+    """``build()`` with torch's generator seeded from the global seed and ``name``, restored afterwards."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed((torch.initial_seed() * 1_000_003 + zlib.crc32(name.encode())) % 2**63)
         return build()
+
+
+def _shared_modules(cfg: WorldModelConfig) -> dict[str, nn.Module | None]:
+    """The modules both pre-training objectives share: encoder, occupancy decoder l and prompt (or None).
+
+    Each draws its initial weights from a stream named after it, so they start from the same weights whichever
+    objective or ablation switch builds them, and whatever was built before them: a comparison of objectives or
+    ablation rows does not also compare initialisations (docs/results/pretrain.md, Run 10)."""
+    return {"encoder": _seeded("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
+            "occupancy_head": _seeded("occupancy_head", lambda: _build_occupancy_head(cfg)),
+            "prompt": _seeded("prompt", lambda: _build_prompt(cfg))}
 
 
 def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
@@ -202,18 +208,16 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
                 min_std=m.min_std, dmb=cfg.dmb, memory_size=m.memory_size, memory_heads=m.memory_heads,
                 mln=cfg.mln, num_objects=m.num_objects)
     return DriveWorld(
-        encoder=_shared("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
+        **_shared_modules(cfg),
         mssm=mssm,
         state_decoder=AdaINBEVGenerator(mssm.feature_dim, cfg.decoder.channels, c, bev_hw,
                                         cfg.decoder.upsamples),
-        occupancy_head=_shared("occupancy_head", lambda: _build_occupancy_head(cfg)),
         policy=PolicyHead(mssm.feature_dim, cfg.decoder.policy_hidden),
         grid=cfg.grid,
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
                                     residual=cfg.ssp_residual) if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
-        prompt=_shared("prompt", lambda: _build_prompt(cfg)),
         seed=cfg.seed,
         decode_state=cfg.decode_state,
     )
@@ -221,9 +225,7 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
 
 def build_occ_pretrain_model(cfg: WorldModelConfig) -> OccupancyPretrainModel:
     """The single-frame occupancy baseline on the same encoder, decoder and prompt settings."""
-    return OccupancyPretrainModel(_shared("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
-                                  _shared("occupancy_head", lambda: _build_occupancy_head(cfg)), cfg.loss,
-                                  _shared("prompt", lambda: _build_prompt(cfg)))
+    return OccupancyPretrainModel(**_shared_modules(cfg), loss=cfg.loss)
 
 
 def debug() -> WorldModelConfig:
