@@ -64,3 +64,43 @@ def test_steering_from_a_circle_is_the_kinematic_bicycle_angle():
     # |dp| / dt measures chords, a little shorter than the arc: the curvature comes out 0.3 % high.
     assert np.allclose(derived[:, 1], np.arctan(WHEELBASE / radius) * STEER_RATIO, rtol=1e-2)
     assert steering_from_yaw_rate(np.array([0.0]), np.array([0.3]))[0] == 0.0  # standing still: no curvature
+
+
+def test_poses_from_actions_drive_the_kinematic_bicycle_arc():
+    import torch
+
+    from driveworld.models.heads.common import poses_from_actions
+
+    radius, speed, dt = 20.0, 5.0, 0.5
+    steer = float(np.arctan(WHEELBASE / radius) * STEER_RATIO)
+    actions = torch.tensor([[[speed, steer]] * 5, [[speed, 0.0]] * 5])  # (2, 5, 2): a left circle, a straight
+    poses = poses_from_actions(actions, torch.full((2, 4), dt))
+    assert poses.shape == (2, 4, 4, 4)
+    angle = speed * dt * np.arange(1, 5) / radius
+    assert np.allclose(poses[0, :, 0, 3], radius * np.sin(angle), atol=1e-4)
+    assert np.allclose(poses[0, :, 1, 3], radius * (1 - np.cos(angle)), atol=1e-4)
+    assert np.allclose(np.arctan2(poses[0, :, 1, 0], poses[0, :, 0, 0]), angle, atol=1e-5)
+    assert np.allclose(poses[1, :, 0, 3], speed * dt * np.arange(1, 5), atol=1e-5)
+    assert np.allclose(poses[1, :, 1, 3], 0.0) and np.allclose(poses[1, :, :3, :3], np.eye(3))
+
+
+def test_integrating_the_expert_actions_follows_the_ego_poses(world):
+    """The ego motion ``model.ssp_imagine_warp`` moves b^ along: the world's expert actions, integrated over
+    four keyframes (2 s), land near the ego's recorded poses."""
+    import torch
+
+    from driveworld.models.heads.common import poses_from_actions, relative_poses
+
+    index = ClipIndex.load(world.nus_index)
+    a = index.arrays
+    errors, travelled = [], []
+    for scene in index.scenes:
+        for i in range(scene["start"], scene["stop"] - 4):
+            rows = slice(i, i + 5)
+            dt = torch.tensor(np.diff(a["timestamps"][rows]) * 1e-6)[None]
+            ours = poses_from_actions(torch.tensor(a["actions"][rows])[None], dt)[0, -1]
+            truth = relative_poses(torch.tensor(a["ego2global"][rows])[None], 0)[0, -1]
+            errors.append(float((ours[:2, 3] - truth[:2, 3]).norm()))
+            travelled.append(float(truth[:2, 3].norm()))
+    assert max(travelled) > 2.0  # the ego does move in this world
+    assert np.mean(errors) < 0.1 * np.mean(travelled) and max(errors) < 2.0

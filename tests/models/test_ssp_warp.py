@@ -1,5 +1,6 @@
 """Static Scene Propagation's options: ``model.ssp_warp`` (b^ resampled into each decoded frame with the ego poses),
-``ssp_frame``, ``ssp_residual``, and the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
+``ssp_frame``, ``ssp_residual``, ``ssp_imagine_warp`` (imagined frames' b^ moved along the policy's ego motion) and
+the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
 
 import dataclasses
 import math
@@ -192,3 +193,55 @@ def test_world_model_reduces_to_the_single_frame_baseline(debug_cfg, synthetic_b
     default.load_state_dict(world.state_dict())
     with torch.no_grad():
         assert not torch.allclose(default.predict(batch)["occupancy"][:, :t], theirs["occupancy"])
+
+
+def _imagine_warp_pair(cfg):
+    torch.manual_seed(0)
+    plain = build_world_model(dataclasses.replace(cfg, ssp_frame="own"))
+    moved = build_world_model(dataclasses.replace(cfg, ssp_frame="own", ssp_imagine_warp=True))
+    moved.load_state_dict(plain.state_dict())
+    return plain, moved
+
+
+def test_imagine_warp_moves_b_hat_along_the_policys_ego_motion(debug_cfg):
+    _, model = _imagine_warp_pair(debug_cfg)
+    c, ny, nx = model.ssp.fuse.out_channels, debug_cfg.grid.ny, debug_cfg.grid.nx
+    static = torch.randn(2, 1, c, ny, nx).expand(-1, 5, -1, -1, -1)  # 3 observed + 2 imagined, latest b^
+    speed = 4.0
+    actions = torch.tensor([speed, 0.0]).expand(2, 5, 2)
+    moved = model._move_imagined(static, actions, [None] * 5, 3)
+    torch.testing.assert_close(moved[:, :3], static[:, :3])  # observed frames keep their own b^
+    for k in (1, 2):  # imagined frame k sits speed * 0.5 s * k ahead of the latest observed frame
+        expected = warp_bev(static[:, 0], _pose(x=speed * 0.5 * k)[None].expand(2, 4, 4), debug_cfg.grid)
+        torch.testing.assert_close(moved[:, 2 + k], expected, atol=1e-5, rtol=1e-5)
+    still = model._move_imagined(static, torch.zeros(2, 5, 2), [None] * 5, 3)
+    torch.testing.assert_close(still, static)  # standing still: b^ stays
+    with pytest.raises(ValueError, match="ssp_imagine_warp"):
+        dataclasses.replace(debug_cfg, ssp_imagine_warp=True)  # random frame, unwarped: b^ not aligned
+    with pytest.raises(ValueError, match="ssp_imagine_warp"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_imagine_warp=True)
+
+
+def test_imagine_warp_changes_only_imagined_frames_and_streams(debug_cfg, synthetic_batch):
+    from tests.models.test_world_model import FRAME_KEYS
+
+    plain, moved = _imagine_warp_pair(debug_cfg)
+    plain.eval()
+    moved.eval()
+    batch = synthetic_batch(debug_cfg, batch_size=2, seed=1)
+    t, horizon = debug_cfg.observe_steps, debug_cfg.imagine_steps
+    with torch.no_grad():
+        base, clip = plain.predict(batch), moved.predict(batch)
+    torch.testing.assert_close(clip["occupancy"][:, :t], base["occupancy"][:, :t])
+    assert not torch.allclose(clip["occupancy"][:, t:], base["occupancy"][:, t:])
+    state = None
+    with torch.no_grad():
+        for i in range(t):
+            out, state = moved.observe_stream({k: batch[k][:, i] for k in FRAME_KEYS}, state,
+                                              horizon=horizon if i == t - 1 else 0)
+    torch.testing.assert_close(out["future_occupancy"], clip["occupancy"][:, t:], atol=1e-4, rtol=1e-4)
+    moved.train()
+    loss, _ = moved(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and moved.ssp.z[0].weight.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.any() for p in moved.policy.parameters())  # from the action L1

@@ -107,6 +107,11 @@ class WorldModelConfig:
     ssp_frame: Literal["random", "own"] = "random"
     # z of b^ = z(b') as a residual block, b' + z'(b'): an opt-in choice, see docs/results/pretrain.md Run 10.
     ssp_residual: bool = False
+    # Warp each imagined frame's b^ (the latest observed frame's) into that frame's ego frame along the ego motion
+    # of the policy's own actions (a kinematic bicycle), in training and eval. Not in the paper, which decodes
+    # imagined frames from the unwarped b^: an opt-in deviation, see docs/results/pretrain.md Run 11. It needs b^
+    # aligned with the latest observed frame in training: ssp_frame='own' or ssp_warp.
+    ssp_imagine_warp: bool = False
     # False: the occupancy decoder reads b^ (and the prompt) alone, a zero map in place of the state BEV m(h~, s).
     # A diagnostic ablation, not in the paper: it asks what the state BEV costs or adds (docs/results/pretrain.md,
     # Run 10). The latent still trains through the KL and the action L1.
@@ -135,6 +140,10 @@ class WorldModelConfig:
                              "ssp=True, and ssp_warp=False since the warp would be the identity")
         if self.ssp_residual and not self.ssp:
             raise ValueError("ssp_residual is the form of Static Scene Propagation's z: it needs ssp=True")
+        if self.ssp_imagine_warp and not (self.ssp and (self.ssp_frame == "own" or self.ssp_warp)):
+            raise ValueError("ssp_imagine_warp moves the latest observed frame's b^ into each imagined frame: it "
+                             "needs ssp=True and, in training, b^ aligned with that frame: ssp_frame='own' or "
+                             "ssp_warp=True")
         if not self.decode_state and not self.ssp:
             raise ValueError("decode_state=False decodes occupancy from Static Scene Propagation's b^ alone: it "
                              "needs ssp=True")
@@ -216,7 +225,8 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         grid=cfg.grid,
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
-                                    residual=cfg.ssp_residual) if cfg.ssp else None,
+                                    residual=cfg.ssp_residual, imagine_warp=cfg.ssp_imagine_warp)
+        if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         seed=cfg.seed,
         decode_state=cfg.decode_state,

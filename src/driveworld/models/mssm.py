@@ -75,15 +75,20 @@ class StaticScenePropagation(nn.Module):
     training, as the paper; "own" gives every decoded frame the b' it gets in eval (its own, or the latest
     observed one for imagined frames). ``residual``: z(b') = b' + z'(b'), so that b' reaches the decoder
     through an identity path as well as through the two convolutions z' (the paper leaves z's form open).
+    ``imagine_warp`` (read by the world model): each imagined frame's b^, the latest observed frame's, is
+    resampled into that imagined frame's ego frame along the ego motion of the policy's own actions, in
+    training and eval (a deviation: the paper decodes imagined frames from the unwarped b^).
     """
 
-    def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False) -> None:
+    def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False,
+                 imagine_warp: bool = False) -> None:
         super().__init__()
         if frame not in SSP_FRAMES:
             raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
         self.warp = warp
         self.frame = frame
         self.residual = residual
+        self.imagine_warp = imagine_warp
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

@@ -13,7 +13,8 @@ Propagation reads one random observed frame per clip in training (drawn from ``f
 reads the latest observed frame, so predictions are causal and ``observe_stream`` (one frame at a time)
 reproduces the clip path. ``model.ssp_warp`` (off by default, as the paper) warps the training frame's b^ into
 each decoded frame with the ego poses; ``model.ssp_frame=own`` (also off by default) trains with eval's choice of
-frame. Task prompts "occupancy_current" / "occupancy_future" condition the
+frame; ``model.ssp_imagine_warp`` (off) moves each imagined frame's b^ along the policy's ego motion. Task
+prompts "occupancy_current" / "occupancy_future" condition the
 decoder BEV of observed / imagined frames.
 """
 
@@ -26,7 +27,7 @@ from driveworld import keys
 from driveworld.losses import LossConfig, world_model_loss
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
-from driveworld.models.heads.common import warp_bev
+from driveworld.models.heads.common import poses_from_actions, warp_bev
 from driveworld.models.memory import VelocityHead
 from driveworld.models.mssm import KEYFRAME_INTERVAL_S, MSSM, Gaussian, StaticScenePropagation
 from driveworld.models.prompt import TaskPrompt
@@ -153,6 +154,21 @@ class DriveWorld(nn.Module):
         static = self.ssp(bev.flatten(0, 1)).view(bev.shape)
         return static[:, latest]
 
+    def _move_imagined(self, static: torch.Tensor | None, actions: torch.Tensor, dts: list[torch.Tensor | None],
+                       current: int) -> torch.Tensor | None:
+        """With ``ssp.imagine_warp``: b^ (B, F, C, Y, X), aligned with the latest observed frame for the imagined
+        frames (index >= ``current``), resampled into each imagined frame's ego frame along the ego motion that
+        the policy's actions (B, F, 2) imply over the intervals ``dts`` (F entries, (B,) seconds or None for
+        0.5 s). The actions are detached: the policy learns from the action L1 only, as in imagination."""
+        if static is None or not self.ssp.imagine_warp or static.shape[1] <= current:
+            return static
+        b, f = static.shape[:2]
+        dt = torch.stack([torch.full((b,), KEYFRAME_INTERVAL_S, device=static.device) if d is None
+                          else d.to(static.device) for d in dts[current:f]], 1)
+        dst2src = poses_from_actions(actions[:, current - 1:f].detach().float(), dt)  # (B, F - current, 4, 4)
+        moved = warp_bev(static[:, current:].flatten(0, 1), dst2src.flatten(0, 1), self.grid)
+        return torch.cat([static[:, :current], moved.view(b, f - current, *static.shape[2:])], 1)
+
     @staticmethod
     def _intervals(batch: dict, total: int, like: torch.Tensor) -> list[torch.Tensor | None]:
         """Seconds between consecutive frames, one (B,) tensor per step (None: the MSSM's 0.5 s default)."""
@@ -186,11 +202,13 @@ class DriveWorld(nn.Module):
             state, out = self._imagine(dts[i], state)
             steps.append(out)
         features = torch.stack([s["features"] for s in steps], 1)
-        logits, flow = self._decode(features, self._static(bev, total, batch.get(keys.EGO2GLOBAL)), t)
+        policy_actions = torch.stack([s["action"] for s in steps], 1)
+        static = self._move_imagined(self._static(bev, total, batch.get(keys.EGO2GLOBAL)), policy_actions, dts, t)
+        logits, flow = self._decode(features, static, t)
         outputs = {
             "occupancy": logits,
             "flow": flow,
-            "action": torch.stack([s["action"] for s in steps], 1),
+            "action": policy_actions,
             "posterior": _stack([s["posterior"] for s in steps[:t]]),
             "prior": _stack([s["prior"] for s in steps[:t]]),
             "bev": bev,
@@ -239,8 +257,9 @@ class DriveWorld(nn.Module):
             features.append(step["features"])
             actions.append(step["action"])
         static = None if self.ssp is None else self.ssp(bev)[:, None].expand(-1, 1 + horizon, -1, -1, -1)
-        logits, flow = self._decode(torch.stack(features, 1), static, 1)
         actions = torch.stack(actions, 1)
+        static = self._move_imagined(static, actions, [None] * (1 + horizon), 1)
+        logits, flow = self._decode(torch.stack(features, 1), static, 1)
         outputs = {"occupancy": logits[:, 0], "flow": None if flow is None else flow[:, 0],
                    "action": actions[:, 0], "bev": bev,
                    "future_occupancy": logits[:, 1:], "future_action": actions[:, 1:]}
