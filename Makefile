@@ -1,5 +1,8 @@
 # Each target creates .venv and installs what it needs, so on a fresh clone it is the only command needed.
 PY ?= python3
+# pytest-xdist workers for `make test`, one OpenMP thread each: on the 2-core CI machine two workers keep both cores
+# busy through the suite's single-threaded parts (world generation, nuScenes metrics, subprocess start-up).
+JOBS ?= 2
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -17,7 +20,8 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check src tests
 	# PASSIVE: OpenMP threads that spin while waiting slow a 2-core machine down 5-20x when anything else runs.
-	OMP_NUM_THREADS=2 OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest -x -q tests
+	# --dist loadgroup: tests/conftest.py makes each test directory a group, so its fixtures are built once.
+	OMP_NUM_THREADS=1 OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest -x -q -n $(JOBS) --dist loadgroup tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
