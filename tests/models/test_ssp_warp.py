@@ -245,3 +245,28 @@ def test_imagine_warp_changes_only_imagined_frames_and_streams(debug_cfg, synthe
     loss.backward()
     assert torch.isfinite(loss) and moved.ssp.z[0].weight.grad.abs().sum() > 0
     assert any(p.grad is not None and p.grad.any() for p in moved.policy.parameters())  # from the action L1
+
+
+def test_detach_imagined_keeps_the_imagined_frames_loss_off_b_hat(debug_cfg, synthetic_batch):
+    """With ``ssp_detach_imagined`` (and the state BEV off, so the latent is no second path), the imagined frames'
+    occupancy CE reaches the decoder but not z or the encoder; the observed frames' CE still reaches both."""
+    cfg = dataclasses.replace(debug_cfg, ssp_frame="own", decode_state=False, ssp_detach_imagined=True)
+    torch.manual_seed(0)
+    model = build_world_model(cfg).train()
+    plain = build_world_model(dataclasses.replace(cfg, ssp_detach_imagined=False)).train()
+    plain.load_state_dict(model.state_dict())
+    batch = synthetic_batch(cfg)
+    t = debug_cfg.observe_steps
+    target = batch[keys.OCC][:, t:].long()
+    for net, reaches in ((model, False), (plain, True)):
+        logits = net.predict(batch)["occupancy"][:, t:]
+        torch.nn.functional.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1)).backward()
+        z_grad = net.ssp.z[0].weight.grad
+        assert (z_grad is not None and z_grad.abs().sum() > 0) == reaches
+        assert net.occupancy_head.parameters().__next__().grad.abs().sum() > 0
+    model.zero_grad()
+    logits = model.predict(batch)["occupancy"][:, :t]
+    torch.nn.functional.cross_entropy(logits.flatten(0, 1), batch[keys.OCC][:, :t].long().flatten(0, 1)).backward()
+    assert model.ssp.z[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="ssp_detach_imagined"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_detach_imagined=True)

@@ -112,6 +112,10 @@ class WorldModelConfig:
     # imagined frames from the unwarped b^: an opt-in deviation, see docs/results/pretrain.md Run 11. It needs b^
     # aligned with the latest observed frame in training: ssp_frame='own' or ssp_warp.
     ssp_imagine_warp: bool = False
+    # Detach b^ where it enters the imagined frames' decoding: their occupancy then trains the encoder (and z) through
+    # the latent only, and the decoder l through both. Not in the paper: an opt-in deviation that asks whether the
+    # imagined frames pull the current frame's b^ (docs/results/pretrain.md Run 11).
+    ssp_detach_imagined: bool = False
     # False: the occupancy decoder reads b^ (and the prompt) alone, a zero map in place of the state BEV m(h~, s).
     # A diagnostic ablation, not in the paper: it asks what the state BEV costs or adds (docs/results/pretrain.md,
     # Run 10). The latent still trains through the KL and the action L1.
@@ -144,6 +148,8 @@ class WorldModelConfig:
             raise ValueError("ssp_imagine_warp moves the latest observed frame's b^ into each imagined frame: it "
                              "needs ssp=True and, in training, b^ aligned with that frame: ssp_frame='own' or "
                              "ssp_warp=True")
+        if self.ssp_detach_imagined and not self.ssp:
+            raise ValueError("ssp_detach_imagined detaches Static Scene Propagation's b^: it needs ssp=True")
         if not self.decode_state and not self.ssp:
             raise ValueError("decode_state=False decodes occupancy from Static Scene Propagation's b^ alone: it "
                              "needs ssp=True")
@@ -225,7 +231,8 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         grid=cfg.grid,
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
-                                    residual=cfg.ssp_residual, imagine_warp=cfg.ssp_imagine_warp)
+                                    residual=cfg.ssp_residual, imagine_warp=cfg.ssp_imagine_warp,
+                                    detach_imagined=cfg.ssp_detach_imagined)
         if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         seed=cfg.seed,

@@ -77,11 +77,13 @@ class StaticScenePropagation(nn.Module):
     through an identity path as well as through the two convolutions z' (the paper leaves z's form open).
     ``imagine_warp`` (read by the world model): each imagined frame's b^, the latest observed frame's, is
     resampled into that imagined frame's ego frame along the ego motion of the policy's own actions, in
-    training and eval (a deviation: the paper decodes imagined frames from the unwarped b^).
+    training and eval (a deviation: the paper decodes imagined frames from the unwarped b^). ``detach_imagined``
+    (read by the world model): the imagined frames decode from a detached b^, so their loss does not reach z or the
+    encoder through it (a deviation as well).
     """
 
     def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False,
-                 imagine_warp: bool = False) -> None:
+                 imagine_warp: bool = False, detach_imagined: bool = False) -> None:
         super().__init__()
         if frame not in SSP_FRAMES:
             raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
@@ -89,6 +91,7 @@ class StaticScenePropagation(nn.Module):
         self.frame = frame
         self.residual = residual
         self.imagine_warp = imagine_warp
+        self.detach_imagined = detach_imagined
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

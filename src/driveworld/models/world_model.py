@@ -156,11 +156,16 @@ class DriveWorld(nn.Module):
 
     def _move_imagined(self, static: torch.Tensor | None, actions: torch.Tensor, dts: list[torch.Tensor | None],
                        current: int) -> torch.Tensor | None:
-        """With ``ssp.imagine_warp``: b^ (B, F, C, Y, X), aligned with the latest observed frame for the imagined
-        frames (index >= ``current``), resampled into each imagined frame's ego frame along the ego motion that
-        the policy's actions (B, F, 2) imply over the intervals ``dts`` (F entries, (B,) seconds or None for
-        0.5 s). The actions are detached: the policy learns from the action L1 only, as in imagination."""
-        if static is None or not self.ssp.imagine_warp or static.shape[1] <= current:
+        """b^ (B, F, C, Y, X) of the imagined frames (index >= ``current``), aligned with the latest observed frame:
+        detached with ``ssp.detach_imagined``; with ``ssp.imagine_warp``, resampled into each imagined frame's ego
+        frame along the ego motion that the policy's actions (B, F, 2) imply over the intervals ``dts`` (F entries,
+        (B,) seconds or None for 0.5 s). The actions are detached: the policy learns from the action L1 only, as
+        in imagination."""
+        if static is None or static.shape[1] <= current:
+            return static
+        if self.ssp.detach_imagined:
+            static = torch.cat([static[:, :current], static[:, current:].detach()], 1)
+        if not self.ssp.imagine_warp:
             return static
         b, f = static.shape[:2]
         dt = torch.stack([torch.full((b,), KEYFRAME_INTERVAL_S, device=static.device) if d is None
