@@ -270,3 +270,23 @@ def test_detach_imagined_keeps_the_imagined_frames_loss_off_b_hat(debug_cfg, syn
     assert model.ssp.z[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="ssp_detach_imagined"):
         dataclasses.replace(debug_cfg, ssp=False, ssp_detach_imagined=True)
+
+
+def test_fuse_init_static_starts_as_b_hat_and_changes_nothing_else(debug_cfg):
+    torch.manual_seed(0)
+    default = build_world_model(debug_cfg)
+    torch.manual_seed(0)
+    static = build_world_model(dataclasses.replace(debug_cfg, ssp_fuse_init="static"))
+    a, b = default.state_dict(), static.state_dict()
+    assert [k for k in a if not torch.equal(a[k], b[k])] == ["ssp.fuse.weight", "ssp.fuse.bias"]
+    c, ny, nx = static.ssp.fuse.out_channels, debug_cfg.grid.ny, debug_cfg.grid.nx
+    state_bev, b_hat = torch.randn(2, c, ny, nx), torch.randn(2, c, ny, nx)
+    torch.testing.assert_close(static.ssp.combine(state_bev, b_hat), b_hat)
+    assert not torch.allclose(default.ssp.combine(state_bev, b_hat), b_hat)
+    # the state BEV's weights start at zero but are trained: their gradient is not zero
+    static.ssp.combine(state_bev, b_hat).square().sum().backward()
+    assert static.ssp.fuse.weight.grad[:, :c].abs().sum() > 0
+    with pytest.raises(ValueError, match="ssp_fuse_init"):
+        dataclasses.replace(debug_cfg, ssp_fuse_init="identity")
+    with pytest.raises(ValueError, match="ssp_fuse_init"):
+        dataclasses.replace(debug_cfg, ssp=False, ssp_fuse_init="static")

@@ -116,6 +116,11 @@ class WorldModelConfig:
     # the latent only, and the decoder l through both. Not in the paper: an opt-in deviation that asks whether the
     # imagined frames pull the current frame's b^ (docs/results/pretrain.md Run 11).
     ssp_detach_imagined: bool = False
+    # The initial weights of SSP's fuse (the 1x1 conv over [m(h~, s), b^]): "default" (PyTorch's), or "static", which
+    # passes b^ through and gives the state BEV zero weight at the start, so that DriveWorld's observed frames begin
+    # decoding as the single-frame objective does and the state BEV's weight is learnt from there (an opt-in choice;
+    # the paper leaves the fusion's initialisation open; docs/results/pretrain.md Run 11).
+    ssp_fuse_init: Literal["default", "static"] = "default"
     # False: the occupancy decoder reads b^ (and the prompt) alone, a zero map in place of the state BEV m(h~, s).
     # A diagnostic ablation, not in the paper: it asks what the state BEV costs or adds (docs/results/pretrain.md,
     # Run 10). The latent still trains through the KL and the action L1.
@@ -148,6 +153,10 @@ class WorldModelConfig:
             raise ValueError("ssp_imagine_warp moves the latest observed frame's b^ into each imagined frame: it "
                              "needs ssp=True and, in training, b^ aligned with that frame: ssp_frame='own' or "
                              "ssp_warp=True")
+        if self.ssp_fuse_init not in ("default", "static"):
+            raise ValueError(f"ssp_fuse_init must be 'default' or 'static', got {self.ssp_fuse_init!r}")
+        if self.ssp_fuse_init != "default" and not self.ssp:
+            raise ValueError("ssp_fuse_init initialises Static Scene Propagation's fuse: it needs ssp=True")
         if self.ssp_detach_imagined and not self.ssp:
             raise ValueError("ssp_detach_imagined detaches Static Scene Propagation's b^: it needs ssp=True")
         if not self.decode_state and not self.ssp:
@@ -232,7 +241,7 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
                                     residual=cfg.ssp_residual, imagine_warp=cfg.ssp_imagine_warp,
-                                    detach_imagined=cfg.ssp_detach_imagined)
+                                    detach_imagined=cfg.ssp_detach_imagined, fuse_init=cfg.ssp_fuse_init)
         if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         seed=cfg.seed,

@@ -79,11 +79,12 @@ class StaticScenePropagation(nn.Module):
     resampled into that imagined frame's ego frame along the ego motion of the policy's own actions, in
     training and eval (a deviation: the paper decodes imagined frames from the unwarped b^). ``detach_imagined``
     (read by the world model): the imagined frames decode from a detached b^, so their loss does not reach z or the
-    encoder through it (a deviation as well).
+    encoder through it (a deviation as well). ``fuse_init="static"`` starts ``combine`` as b^ itself: identity
+    weights on b^'s channels, zeros on the state BEV's, zero bias.
     """
 
     def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False,
-                 imagine_warp: bool = False, detach_imagined: bool = False) -> None:
+                 imagine_warp: bool = False, detach_imagined: bool = False, fuse_init: str = "default") -> None:
         super().__init__()
         if frame not in SSP_FRAMES:
             raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
@@ -99,6 +100,13 @@ class StaticScenePropagation(nn.Module):
             nn.Conv2d(channels, channels, 3, padding=1),
         )
         self.fuse = nn.Conv2d(2 * channels, channels, 1)
+        if fuse_init == "static":
+            with torch.no_grad():
+                self.fuse.weight.zero_()
+                self.fuse.weight[:, channels:, 0, 0] = torch.eye(channels)
+                self.fuse.bias.zero_()
+        elif fuse_init != "default":
+            raise ValueError(f"StaticScenePropagation fuse_init must be 'default' or 'static', got {fuse_init!r}")
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         return bev + self.z(bev) if self.residual else self.z(bev)
