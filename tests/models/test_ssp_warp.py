@@ -1,6 +1,6 @@
 """Static Scene Propagation's options: ``model.ssp_warp`` (b^ resampled into each decoded frame with the ego poses),
-``ssp_frame``, ``ssp_residual``, ``ssp_imagine_warp`` (imagined frames' b^ moved along the policy's ego motion) and
-the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
+``ssp_frame``, ``ssp_residual``, ``ssp_imagine_warp`` (imagined frames' b^ moved along the policy's ego motion),
+``ssp_detach_imagined``, ``ssp_fuse_init`` and the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
 
 import dataclasses
 import math
@@ -209,12 +209,12 @@ def test_imagine_warp_moves_b_hat_along_the_policys_ego_motion(debug_cfg):
     static = torch.randn(2, 1, c, ny, nx).expand(-1, 5, -1, -1, -1)  # 3 observed + 2 imagined, latest b^
     speed = 4.0
     actions = torch.tensor([speed, 0.0]).expand(2, 5, 2)
-    moved = model._move_imagined(static, actions, [None] * 5, 3)
+    moved = model._imagined_static(static, actions, [None] * 5, 3)
     torch.testing.assert_close(moved[:, :3], static[:, :3])  # observed frames keep their own b^
     for k in (1, 2):  # imagined frame k sits speed * 0.5 s * k ahead of the latest observed frame
         expected = warp_bev(static[:, 0], _pose(x=speed * 0.5 * k)[None].expand(2, 4, 4), debug_cfg.grid)
         torch.testing.assert_close(moved[:, 2 + k], expected, atol=1e-5, rtol=1e-5)
-    still = model._move_imagined(static, torch.zeros(2, 5, 2), [None] * 5, 3)
+    still = model._imagined_static(static, torch.zeros(2, 5, 2), [None] * 5, 3)
     torch.testing.assert_close(still, static)  # standing still: b^ stays
     with pytest.raises(ValueError, match="ssp_imagine_warp"):
         dataclasses.replace(debug_cfg, ssp_imagine_warp=True)  # random frame, unwarped: b^ not aligned

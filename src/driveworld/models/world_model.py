@@ -13,9 +13,10 @@ Propagation reads one random observed frame per clip in training (drawn from ``f
 reads the latest observed frame, so predictions are causal and ``observe_stream`` (one frame at a time)
 reproduces the clip path. ``model.ssp_warp`` (off by default, as the paper) warps the training frame's b^ into
 each decoded frame with the ego poses; ``model.ssp_frame=own`` (also off by default) trains with eval's choice of
-frame; ``model.ssp_imagine_warp`` (off) moves each imagined frame's b^ along the policy's ego motion. Task
-prompts "occupancy_current" / "occupancy_future" condition the
-decoder BEV of observed / imagined frames.
+frame; ``model.ssp_imagine_warp`` (off) moves each imagined frame's b^ along the policy's ego motion,
+``model.ssp_detach_imagined`` (off) detaches it there, and ``model.ssp_fuse_init=static`` (off) starts the fusion of
+the state BEV and b^ as b^ itself. Task prompts "occupancy_current" / "occupancy_future" condition the decoder BEV of
+observed / imagined frames.
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ class DriveWorld(nn.Module):
         static = self.ssp(bev.flatten(0, 1)).view(bev.shape)
         return static[:, latest]
 
-    def _move_imagined(self, static: torch.Tensor | None, actions: torch.Tensor, dts: list[torch.Tensor | None],
+    def _imagined_static(self, static: torch.Tensor | None, actions: torch.Tensor, dts: list[torch.Tensor | None],
                        current: int) -> torch.Tensor | None:
         """b^ (B, F, C, Y, X) of the imagined frames (index >= ``current``), aligned with the latest observed frame:
         detached with ``ssp.detach_imagined``; with ``ssp.imagine_warp``, resampled into each imagined frame's ego
@@ -208,7 +209,7 @@ class DriveWorld(nn.Module):
             steps.append(out)
         features = torch.stack([s["features"] for s in steps], 1)
         policy_actions = torch.stack([s["action"] for s in steps], 1)
-        static = self._move_imagined(self._static(bev, total, batch.get(keys.EGO2GLOBAL)), policy_actions, dts, t)
+        static = self._imagined_static(self._static(bev, total, batch.get(keys.EGO2GLOBAL)), policy_actions, dts, t)
         logits, flow = self._decode(features, static, t)
         outputs = {
             "occupancy": logits,
@@ -263,7 +264,7 @@ class DriveWorld(nn.Module):
             actions.append(step["action"])
         static = None if self.ssp is None else self.ssp(bev)[:, None].expand(-1, 1 + horizon, -1, -1, -1)
         actions = torch.stack(actions, 1)
-        static = self._move_imagined(static, actions, [None] * (1 + horizon), 1)
+        static = self._imagined_static(static, actions, [None] * (1 + horizon), 1)
         logits, flow = self._decode(torch.stack(features, 1), static, 1)
         outputs = {"occupancy": logits[:, 0], "flow": None if flow is None else flow[:, 0],
                    "action": actions[:, 0], "bev": bev,
