@@ -28,7 +28,7 @@ from driveworld.models.bev_net import BEVResNet
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.memory import VelocityHead
-from driveworld.models.mssm import MSSM, SSP_FRAMES, StaticScenePropagation
+from driveworld.models.mssm import MSSM, SSP_FRAMES, SSP_FUSE_INITS, StaticScenePropagation
 from driveworld.models.neck import FPNNeck
 from driveworld.models.occ_pretrain import OccupancyPretrainModel
 from driveworld.models.prompt import TaskPrompt
@@ -153,8 +153,8 @@ class WorldModelConfig:
             raise ValueError("ssp_imagine_warp moves the latest observed frame's b^ into each imagined frame: it "
                              "needs ssp=True and, in training, b^ aligned with that frame: ssp_frame='own' or "
                              "ssp_warp=True")
-        if self.ssp_fuse_init not in ("default", "static"):
-            raise ValueError(f"ssp_fuse_init must be 'default' or 'static', got {self.ssp_fuse_init!r}")
+        if self.ssp_fuse_init not in SSP_FUSE_INITS:
+            raise ValueError(f"ssp_fuse_init must be one of {SSP_FUSE_INITS}, got {self.ssp_fuse_init!r}")
         if self.ssp_fuse_init != "default" and not self.ssp:
             raise ValueError("ssp_fuse_init initialises Static Scene Propagation's fuse: it needs ssp=True")
         if self.ssp_detach_imagined and not self.ssp:

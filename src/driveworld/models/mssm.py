@@ -62,6 +62,7 @@ class ObservationEncoder(nn.Module):
 
 # Where Static Scene Propagation's b' comes from in training (``StaticScenePropagation.frame``).
 SSP_FRAMES = ("random", "own")
+SSP_FUSE_INITS = ("default", "static")
 
 
 class StaticScenePropagation(nn.Module):
@@ -105,8 +106,8 @@ class StaticScenePropagation(nn.Module):
                 self.fuse.weight.zero_()
                 self.fuse.weight[:, channels:, 0, 0] = torch.eye(channels)
                 self.fuse.bias.zero_()
-        elif fuse_init != "default":
-            raise ValueError(f"StaticScenePropagation fuse_init must be 'default' or 'static', got {fuse_init!r}")
+        elif fuse_init not in SSP_FUSE_INITS:
+            raise ValueError(f"StaticScenePropagation fuse_init must be one of {SSP_FUSE_INITS}, got {fuse_init!r}")
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         return bev + self.z(bev) if self.residual else self.z(bev)
