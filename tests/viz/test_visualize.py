@@ -114,7 +114,9 @@ def test_load_detector_builds_only_the_detection_part_of_a_fine_tuned_run(tmp_pa
     ft.heads["detection"].score_threshold = 0.0
     want = ft.predict(batch)["detections"][0]
     got = model.predict(batch)["detections"][0]
-    torch.testing.assert_close(got.boxes, want.boxes)
+    # the same weights and input through two differently built models: float32 kernels may sum in another order
+    # (a fresh-clone run differed by 1.5e-5 rad in one yaw), so equal up to float32 rounding, not bit for bit
+    torch.testing.assert_close(got.boxes, want.boxes, atol=1e-4, rtol=1e-5)
 
 
 def test_load_detector_refuses_runs_without_a_detector_or_with_other_cameras(tmp_path) -> None:
