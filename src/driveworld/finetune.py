@@ -68,18 +68,42 @@ def keep_fraction(dataset, fraction: float, seed: int) -> None:
              len(dataset.clips))
 
 
-def _score(model: DownstreamModel, cfg: RunConfig, split: str, device: torch.device) -> dict[str, float]:
+def _val_loader(cfg: RunConfig, split: str, max_clips: int = 0) -> tuple[str, int, DataLoader]:
+    """(split, clip count, loader) over the first ``max_clips`` clips (0: all) of ``split``; the train split,
+    with a warning, where ``split`` has no clip (a small simulated root)."""
     try:
         dataset = downstream_dataset(cfg, split)
     except DataError as err:
         log.warning("evaluating on the train split: %s", err)
         split, dataset = "train", downstream_dataset(cfg, "train")
-    loader = DataLoader(dataset, batch_size=cfg.data.batch_size, shuffle=False, collate_fn=collate_clips,
+    n = len(dataset) if max_clips == 0 else min(max_clips, len(dataset))
+    loader = DataLoader(dataset, batch_size=cfg.data.batch_size, sampler=range(n), collate_fn=collate_clips,
                         num_workers=cfg.data.num_workers)
+    return split, n, loader
+
+
+def _score(model: DownstreamModel, cfg: RunConfig, split: str, device: torch.device) -> dict[str, float]:
+    split, n, loader = _val_loader(cfg, split)
     model.eval()
     with torch.no_grad():
         metrics = evaluate(model, (to_device(b, device) for b in loader), cfg.downstream.tasks)
-    return {"split": split, "clips": len(dataset), **metrics}
+    return {"split": split, "clips": n, **metrics}
+
+
+class PeriodicEvaluator:
+    """The training loop's evaluator for ``train.eval_every``: the downstream metrics (``downstream_eval.evaluate``)
+    of the first ``train.eval_clips`` val clips (0: all), logged as ``eval/<metric>`` in metrics.jsonl and
+    TensorBoard. The loader is built on first use, so a run that never evaluates midway builds none."""
+
+    def __init__(self, cfg: RunConfig, device: torch.device) -> None:
+        self.cfg, self.device = cfg, device
+        self.loader: DataLoader | None = None
+
+    def __call__(self, model: DownstreamModel) -> dict[str, float]:
+        if self.loader is None:
+            _, _, self.loader = _val_loader(self.cfg, "val", self.cfg.train.eval_clips)
+        metrics = evaluate(model, (to_device(b, self.device) for b in self.loader), self.cfg.downstream.tasks)
+        return {k: float(v) for k, v in metrics.items() if isinstance(v, int | float)}
 
 
 def _write_eval(out_dir: Path, metrics: dict, title: str) -> None:
@@ -100,7 +124,8 @@ def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
             cfg = apply_overrides(cfg, [f"downstream.init={load_checkpoint(init).path}"])
         rng.seed_all(cfg.train.seed)
         model = build_downstream(cfg.model, cfg.downstream)
-        result = train(model, dataset, collate_clips, cfg, out_dir, env=env, resume=resume, epoch_keys=True)
+        result = train(model, dataset, collate_clips, cfg, out_dir, env=env, resume=resume, epoch_keys=True,
+                       evaluate=PeriodicEvaluator(cfg, env.device), name="finetune")
         metrics: dict = {}
         if result.status == "completed" and env.is_main:
             metrics = {"step": result.step, **_score(model, cfg, "val", env.device)}

@@ -39,6 +39,19 @@ def test_pretrain_finetune_evaluate_visualize(index, tmp_path, capsys):
         assert (viz / name).stat().st_size > 0, name
 
 
+def test_finetune_evaluates_every_eval_every_steps(index, tmp_path):
+    """train.eval_every scores the first train.eval_clips val clips during fine-tuning, as in pre-training."""
+    run = tmp_path / "ft"
+    assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(run), "--init", "scratch",
+                 "--tasks", "detection,mapping", "--steps", "2",
+                 "--set", "train.eval_every=1", "train.eval_clips=1", "train.log_every=1"]) == 0
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    evaluated = [r for r in records if "eval/mAP" in r]
+    assert [r["step"] for r in evaluated] == [1, 2]
+    assert all({"eval/NDS", "eval/IoU_drivable"} <= set(r) for r in evaluated)
+    assert not any(k.startswith("eval/") and "occ_miou" in k for r in records for k in r)
+
+
 def test_finetune_rejects_unknown_tasks_and_bad_fraction(index, tmp_path, capsys):
     assert main(["finetune", "--preset", "debug", "--data", str(index), "--out", str(tmp_path / "a"),
                  "--tasks", "detection,dancing"]) == 2

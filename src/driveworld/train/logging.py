@@ -51,10 +51,11 @@ class RunLogger:
         enabled: rank 0.
         total_steps, start_step: the progress bar's range.
         resume_step: when resuming, drop records with ``step > resume_step`` and purge later TB events.
+        name: the progress bar's label.
     """
 
     def __init__(self, out_dir: Path, enabled: bool, total_steps: int, start_step: int = 0,
-                 resume_step: int | None = None) -> None:
+                 resume_step: int | None = None, name: str = "pretrain") -> None:
         self.enabled = enabled
         self.file = self.writer = self.bar = None
         if not enabled:
@@ -71,7 +72,7 @@ class RunLogger:
         self.file = open(path, "a")  # noqa: SIM115 -- held open for the run, closed by close()
         self.writer = SummaryWriter(str(out_dir / TENSORBOARD),
                                     purge_step=None if resume_step is None else resume_step + 1)
-        self.bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True, desc="pretrain")
+        self.bar = tqdm(total=total_steps, initial=start_step, unit="step", dynamic_ncols=True, desc=name)
 
     def log(self, record: dict) -> None:
         """Append ``record`` (with ``step``) to metrics.jsonl and its numbers to TensorBoard."""

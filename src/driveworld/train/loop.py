@@ -132,7 +132,7 @@ def _restore(ckpt_path: Path, cfg: RunConfig, global_batch: int, model: nn.Modul
 
 def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]], dict], cfg: RunConfig,
           out_dir: Path, *, env: DistEnv | None = None, resume: bool = False, evaluate: Evaluator | None = None,
-          epoch_keys: bool = False) -> TrainResult:
+          epoch_keys: bool = False, name: str = "pretrain") -> TrainResult:
     """Train ``model`` (``model(batch) -> (loss, metrics)``) on ``dataset`` (a map-style dataset of clip
     dicts, collated by ``collate_fn``) as ``cfg`` says, writing logs and checkpoints under ``out_dir``.
 
@@ -140,6 +140,7 @@ def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]],
     there is none). ``evaluate``: called on rank 0 with the unwrapped model in eval mode every
     ``train.eval_every`` steps; its metrics join that step's record as ``eval/<name>``. ``epoch_keys``: index
     the dataset with ``(epoch, index)`` (``driveworld.data.ClipDataset`` seeds its augmentation from it).
+    ``name``: the progress bar's label ("pretrain", "finetune").
     """
     t = cfg.train
     env = env or DistEnv()
@@ -164,7 +165,7 @@ def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]],
     loader = DataLoader(SeededClips(dataset, epoch_keys), batch_sampler=sampler, collate_fn=collate_fn,
                         num_workers=cfg.data.num_workers, pin_memory=env.device.type == "cuda",
                         worker_init_fn=_ignore_stop_signals)
-    logger = RunLogger(out_dir, env.is_main, t.steps, start, start if resume else None)
+    logger = RunLogger(out_dir, env.is_main, t.steps, start, start if resume else None, name=name)
     if latest is not None:
         logger.message(f"resumed from {latest} at step {start}")
     autocast = autocast_factory(env.device, resolve_amp(t.amp, env.device))
