@@ -31,7 +31,7 @@ from driveworld.pretrain import add_pretrain_arguments, index_file, open_run_dir
 from driveworld.train import rng
 from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, load_checkpoint
 from driveworld.train.distributed import barrier, init_distributed, shutdown
-from driveworld.train.loop import to_device, train
+from driveworld.train.loop import train
 
 log = logging.getLogger(__name__)
 
@@ -82,11 +82,11 @@ def _val_loader(cfg: RunConfig, split: str, max_clips: int = 0) -> tuple[str, in
     return split, n, loader
 
 
-def _score(model: DownstreamModel, cfg: RunConfig, split: str, device: torch.device) -> dict[str, float]:
+def _score(model: DownstreamModel, cfg: RunConfig, split: str) -> dict[str, float]:
+    """``evaluate`` on ``split``; it moves each batch to the model's device and restores the model's mode."""
     split, n, loader = _val_loader(cfg, split)
-    model.eval()
     with torch.no_grad():
-        metrics = evaluate(model, (to_device(b, device) for b in loader), cfg.downstream.tasks)
+        metrics = evaluate(model, loader, cfg.downstream.tasks)
     return {"split": split, "clips": n, **metrics}
 
 
@@ -95,15 +95,14 @@ class PeriodicEvaluator:
     of the first ``train.eval_clips`` val clips (0: all), logged as ``eval/<metric>`` in metrics.jsonl and
     TensorBoard. The loader is built on first use, so a run that never evaluates midway builds none."""
 
-    def __init__(self, cfg: RunConfig, device: torch.device) -> None:
-        self.cfg, self.device = cfg, device
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
         self.loader: DataLoader | None = None
 
     def __call__(self, model: DownstreamModel) -> dict[str, float]:
         if self.loader is None:
             _, _, self.loader = _val_loader(self.cfg, "val", self.cfg.train.eval_clips)
-        metrics = evaluate(model, (to_device(b, self.device) for b in self.loader), self.cfg.downstream.tasks)
-        return {k: float(v) for k, v in metrics.items() if isinstance(v, int | float)}
+        return evaluate(model, self.loader, self.cfg.downstream.tasks)
 
 
 def _write_eval(out_dir: Path, metrics: dict, title: str) -> None:
@@ -125,10 +124,10 @@ def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
         rng.seed_all(cfg.train.seed)
         model = build_downstream(cfg.model, cfg.downstream)
         result = train(model, dataset, collate_clips, cfg, out_dir, env=env, resume=resume, epoch_keys=True,
-                       evaluate=PeriodicEvaluator(cfg, env.device), name="finetune")
+                       evaluate=PeriodicEvaluator(cfg), name="finetune")
         metrics: dict = {}
         if result.status == "completed" and env.is_main:
-            metrics = {"step": result.step, **_score(model, cfg, "val", env.device)}
+            metrics = {"step": result.step, **_score(model, cfg, "val")}
             _write_eval(out_dir, metrics, f"{Path(cfg.downstream.init).name or 'scratch'} init, {out_dir.name}")
         barrier(env)
     finally:
@@ -150,7 +149,7 @@ def run_evaluate(ckpt: str | Path, data: str | None = None, out: str | Path | No
     if missing or unexpected:
         raise CheckpointError(f"{loaded.path} is not a fine-tuned downstream model of this configuration: "
                               f"{len(missing)} missing keys (e.g. {missing[:3]}), {len(unexpected)} unexpected")
-    metrics = {"checkpoint": str(loaded.path), "step": loaded.step, **_score(model, cfg, split, torch.device("cpu"))}
+    metrics = {"checkpoint": str(loaded.path), "step": loaded.step, **_score(model, cfg, split)}
     out_dir = Path(out) if out is not None else loaded.path.parent.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_eval(out_dir, metrics, f"step {loaded.step}")
