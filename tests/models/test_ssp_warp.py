@@ -1,6 +1,7 @@
 """Static Scene Propagation's options: ``model.ssp_warp`` (b^ resampled into each decoded frame with the ego poses),
 ``ssp_frame``, ``ssp_residual``, ``ssp_imagine_warp`` (imagined frames' b^ moved along the policy's ego motion),
-``ssp_detach_imagined``, ``ssp_fuse_init`` and the diagnostic ``decode_state=false`` (occupancy from b^ alone)."""
+``ssp_detach_imagined``, ``ssp_mask_imagined``, ``ssp_fuse_init`` and the diagnostic ``decode_state=false``
+(occupancy from b^ alone)."""
 
 import dataclasses
 import math
@@ -270,6 +271,51 @@ def test_detach_imagined_keeps_the_imagined_frames_loss_off_b_hat(debug_cfg, syn
     assert model.ssp.z[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="ssp_detach_imagined"):
         dataclasses.replace(debug_cfg, ssp=False, ssp_detach_imagined=True)
+
+
+def test_mask_imagined_decodes_the_imagined_frames_from_the_latent_alone(debug_cfg, synthetic_batch):
+    """With ``ssp_mask_imagined`` the imagined frames no longer read b^: changing z changes the observed frames'
+    occupancy and not the imagined ones', in the clip path and the stream; the imagined frames' CE reaches the
+    encoder through the latent only, so it trains the MSSM but not z."""
+    from tests.models.test_world_model import FRAME_KEYS
+
+    cfg = dataclasses.replace(debug_cfg, ssp_frame="own", ssp_mask_imagined=True)
+    torch.manual_seed(0)
+    model = build_world_model(cfg).eval()
+    other = build_world_model(cfg).eval()
+    other.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        other.ssp.z[0].weight.mul_(-2.0)
+    batch = synthetic_batch(cfg, batch_size=2, seed=1)
+    t, horizon = cfg.observe_steps, cfg.imagine_steps
+    with torch.no_grad():
+        a, b = model.predict(batch)["occupancy"], other.predict(batch)["occupancy"]
+    assert not torch.allclose(a[:, :t], b[:, :t])
+    torch.testing.assert_close(a[:, t:], b[:, t:])
+    unmasked = build_world_model(dataclasses.replace(cfg, ssp_mask_imagined=False)).eval()
+    unmasked.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        plain = unmasked.predict(batch)["occupancy"]
+    torch.testing.assert_close(plain[:, :t], a[:, :t])
+    assert not torch.allclose(plain[:, t:], a[:, t:])
+    state = None
+    with torch.no_grad():
+        for i in range(t):
+            out, state = model.observe_stream({k: batch[k][:, i] for k in FRAME_KEYS}, state,
+                                              horizon=horizon if i == t - 1 else 0)
+    torch.testing.assert_close(out["future_occupancy"], a[:, t:], atol=1e-4, rtol=1e-4)
+
+    model.train()
+    logits = model.predict(batch)["occupancy"][:, t:]
+    target = batch[keys.OCC][:, t:].long()
+    torch.nn.functional.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1)).backward()
+    assert model.ssp.z[0].weight.grad is None or not model.ssp.z[0].weight.grad.any()
+    assert any(p.grad is not None and p.grad.any() for p in model.mssm.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.encoder.parameters())
+    for bad in ({"ssp_mask_imagined": True, "decode_state": False},
+                {"ssp_mask_imagined": True, "ssp_detach_imagined": True}):
+        with pytest.raises(ValueError, match="ssp_mask_imagined"):
+            dataclasses.replace(debug_cfg, **bad)
 
 
 def test_fuse_init_static_starts_as_b_hat_and_changes_nothing_else(debug_cfg):

@@ -116,6 +116,11 @@ class WorldModelConfig:
     # the latent only, and the decoder l through both. Not in the paper: an opt-in deviation that asks whether the
     # imagined frames pull the current frame's b^ (docs/results/pretrain.md Run 11).
     ssp_detach_imagined: bool = False
+    # Decode the imagined frames without b^ (zeros in its place, in training and eval): their occupancy must then come
+    # from the latent state through m(h~, s), and the decoder can no longer map one b^ to both the present and the
+    # future. Not in the paper, which decodes every frame with b^: an opt-in deviation that asks whether the latent
+    # learns the scene when b^ cannot give it (docs/results/pretrain.md Run 14). Needs decode_state=True.
+    ssp_mask_imagined: bool = False
     # The initial weights of SSP's fuse (the 1x1 conv over [m(h~, s), b^]): "default" (PyTorch's), or "static", which
     # passes b^ through and gives the state BEV zero weight at the start, so that DriveWorld's observed frames begin
     # decoding as the single-frame objective does and the state BEV's weight is learnt from there (an opt-in choice;
@@ -159,6 +164,12 @@ class WorldModelConfig:
             raise ValueError("ssp_fuse_init initialises Static Scene Propagation's fuse: it needs ssp=True")
         if self.ssp_detach_imagined and not self.ssp:
             raise ValueError("ssp_detach_imagined detaches Static Scene Propagation's b^: it needs ssp=True")
+        if self.ssp_mask_imagined and not (self.ssp and self.decode_state):
+            raise ValueError("ssp_mask_imagined decodes the imagined frames from the state BEV m(h~, s) alone: it "
+                             "needs ssp=True and decode_state=True")
+        if self.ssp_mask_imagined and (self.ssp_detach_imagined or self.ssp_imagine_warp):
+            raise ValueError("ssp_mask_imagined removes the imagined frames' b^, so ssp_detach_imagined and "
+                             "ssp_imagine_warp would change nothing: set only one of them")
         if not self.decode_state and not self.ssp:
             raise ValueError("decode_state=False decodes occupancy from Static Scene Propagation's b^ alone: it "
                              "needs ssp=True")
@@ -241,7 +252,8 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         loss=cfg.loss,
         ssp=StaticScenePropagation(c, warp=cfg.ssp_warp, frame=cfg.ssp_frame,
                                     residual=cfg.ssp_residual, imagine_warp=cfg.ssp_imagine_warp,
-                                    detach_imagined=cfg.ssp_detach_imagined, fuse_init=cfg.ssp_fuse_init)
+                                    detach_imagined=cfg.ssp_detach_imagined, mask_imagined=cfg.ssp_mask_imagined,
+                                    fuse_init=cfg.ssp_fuse_init)
         if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         seed=cfg.seed,

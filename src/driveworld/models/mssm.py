@@ -80,12 +80,14 @@ class StaticScenePropagation(nn.Module):
     resampled into that imagined frame's ego frame along the ego motion of the policy's own actions, in
     training and eval (a deviation: the paper decodes imagined frames from the unwarped b^). ``detach_imagined``
     (read by the world model): the imagined frames decode from a detached b^, so their loss does not reach z or the
-    encoder through it (a deviation as well). ``fuse_init="static"`` starts ``combine`` as b^ itself: identity
-    weights on b^'s channels, zeros on the state BEV's, zero bias.
+    encoder through it (a deviation as well). ``mask_imagined`` (read by the world model): the imagined frames decode
+    with zeros in place of b^, from the state BEV alone (a deviation as well). ``fuse_init="static"`` starts
+    ``combine`` as b^ itself: identity weights on b^'s channels, zeros on the state BEV's, zero bias.
     """
 
     def __init__(self, channels: int, warp: bool = False, frame: str = "random", residual: bool = False,
-                 imagine_warp: bool = False, detach_imagined: bool = False, fuse_init: str = "default") -> None:
+                 imagine_warp: bool = False, detach_imagined: bool = False, mask_imagined: bool = False,
+                 fuse_init: str = "default") -> None:
         super().__init__()
         if frame not in SSP_FRAMES:
             raise ValueError(f"StaticScenePropagation frame must be one of {SSP_FRAMES}, got {frame!r}")
@@ -94,6 +96,7 @@ class StaticScenePropagation(nn.Module):
         self.residual = residual
         self.imagine_warp = imagine_warp
         self.detach_imagined = detach_imagined
+        self.mask_imagined = mask_imagined
         self.z = nn.Sequential(
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),

@@ -14,7 +14,8 @@ reads the latest observed frame, so predictions are causal and ``observe_stream`
 reproduces the clip path. ``model.ssp_warp`` (off by default, as the paper) warps the training frame's b^ into
 each decoded frame with the ego poses; ``model.ssp_frame=own`` (also off by default) trains with eval's choice of
 frame; ``model.ssp_imagine_warp`` (off) moves each imagined frame's b^ along the policy's ego motion,
-``model.ssp_detach_imagined`` (off) detaches it there, and ``model.ssp_fuse_init=static`` (off) starts the fusion of
+``model.ssp_detach_imagined`` (off) detaches it there, ``model.ssp_mask_imagined`` (off) decodes the imagined
+frames without it, and ``model.ssp_fuse_init=static`` (off) starts the fusion of
 the state BEV and b^ as b^ itself. Task prompts "occupancy_current" / "occupancy_future" condition the decoder BEV of
 observed / imagined frames.
 """
@@ -158,12 +159,15 @@ class DriveWorld(nn.Module):
     def _imagined_static(self, static: torch.Tensor | None, actions: torch.Tensor, dts: list[torch.Tensor | None],
                        current: int) -> torch.Tensor | None:
         """b^ (B, F, C, Y, X) of the imagined frames (index >= ``current``), aligned with the latest observed frame:
-        detached with ``ssp.detach_imagined``; with ``ssp.imagine_warp``, resampled into each imagined frame's ego
+        detached with ``ssp.detach_imagined``, zeros with ``ssp.mask_imagined`` (the fuse then reads the state BEV
+        alone); with ``ssp.imagine_warp``, resampled into each imagined frame's ego
         frame along the ego motion that the policy's actions (B, F, 2) imply over the intervals ``dts`` (F entries,
         (B,) seconds or None for 0.5 s). The actions are detached: the policy learns from the action L1 only, as
         in imagination."""
         if static is None or static.shape[1] <= current:
             return static
+        if self.ssp.mask_imagined:
+            return torch.cat([static[:, :current], torch.zeros_like(static[:, current:])], 1)
         if self.ssp.detach_imagined:
             static = torch.cat([static[:, :current], static[:, current:].detach()], 1)
         if not self.ssp.imagine_warp:
