@@ -101,6 +101,16 @@ def test_score_run_puts_a_run_next_to_the_prior_on_the_same_clips(index, tmp_pat
     assert json.loads(capsys.readouterr().out)["clips"] == result["clips"]
     with pytest.raises(ValueError, match="every"):
         diagnose.score_split(run, str(index), "train", every=0)
+    # zeros in place of the state BEV: a DriveWorld model whose decoder reads m(h~, s) scores differently
+    zeroed = diagnose.score_split(run, str(index), "train", every=2, zero_state=True)
+    assert zeroed["zero_state"] and not result["zero_state"] and zeroed["clips"] == result["clips"]
+    assert zeroed["prior_occ_miou_t0"] == result["prior_occ_miou_t0"]
+    assert any(zeroed[k] != result[k] for k in result if k.startswith("occ_miou"))
+    single = tmp_path / "single"
+    assert main(["pretrain", "--preset", "debug", "--data", str(index), "--out", str(single), "--steps", "1",
+                 "--set", "train.eval_clips=1", "objective=occ_single_frame"]) == 0
+    with pytest.raises(ValueError, match="zero-state needs a DriveWorld run"):
+        diagnose.score_split(single, str(index), "train", every=2, zero_state=True)
     # a run trained on more indices is scored on the given one alone
     more = tmp_path / "more"
     assert main(["pretrain", "--preset", "debug", "--data", str(index), "--out", str(more), "--steps", "1",

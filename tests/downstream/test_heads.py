@@ -97,6 +97,43 @@ def test_decoding_perfect_targets_recovers_the_boxes_with_map_1(debug_cfg):
     assert metrics["mAP"] == pytest.approx(1.0) and metrics["mATE"] < 1e-3 and metrics["mAVE"] < 1e-3
 
 
+def test_task_groups_keep_a_rare_class_weight_whatever_the_frequent_classes_count(debug_cfg):
+    """CenterPoint's per-group normalisation: the car channel's gradient does not shrink as pedestrians are added."""
+    grid, c = debug_cfg.grid, debug_cfg.encoder.channels
+    car, ped = NUSC_DETECTION_CLASSES.index("car"), NUSC_DETECTION_CLASSES.index("pedestrian")
+
+    def car_gradients(task_groups: bool, pedestrians: int) -> tuple[float, float]:
+        head = DetectionHead(c, grid, channels=16, task_groups=task_groups)
+        boxes = torch.zeros(1, 1 + pedestrians, 9)
+        boxes[0, :, 0] = torch.linspace(-20.0, 20.0, 1 + pedestrians)
+        boxes[0, 0, 1], boxes[0, 1:, 1] = -15.0, 15.0  # the car far from every pedestrian's peak
+        boxes[0, :, 3:6] = torch.tensor([1.9, 4.5, 1.6])
+        labels = torch.tensor([[car] + [ped] * pedestrians])
+        torch.manual_seed(0)
+        out = {"heatmap": torch.randn(1, len(NUSC_DETECTION_CLASSES), grid.ny, grid.nx, requires_grad=True),
+               "regression": torch.randn(1, 10, grid.ny, grid.nx, requires_grad=True)}
+        terms = head.loss(out, head.targets(boxes, labels))
+        (terms["heatmap"] + terms["regression"]).backward()
+        car_cell = head.targets(boxes[:, :1], labels[:, :1])["mask"][0]
+        return (float(out["heatmap"].grad[0, car].abs().sum()),
+                float(out["regression"].grad[0][:, car_cell].abs().sum()))
+
+    grouped = [car_gradients(True, n) for n in (1, 8)]
+    plain = [car_gradients(False, n) for n in (1, 8)]
+    assert grouped[0] == pytest.approx(grouped[1], rel=1e-5)
+    assert plain[1][0] < 0.5 * plain[0][0] and plain[1][1] < 0.5 * plain[0][1]
+    # one group present: its regression normaliser is all the boxes, as without groups
+    head, flat = DetectionHead(c, grid, task_groups=True), DetectionHead(c, grid)
+    boxes = torch.zeros(1, 2, 9)
+    boxes[0, :, 0], boxes[0, :, 3:6] = torch.tensor([-10.0, 10.0]), 1.0
+    labels = torch.tensor([[ped, NUSC_DETECTION_CLASSES.index("traffic_cone")]])
+    out = {"heatmap": torch.randn(1, len(NUSC_DETECTION_CLASSES), grid.ny, grid.nx),
+           "regression": torch.randn(1, 10, grid.ny, grid.nx)}
+    target = head.targets(boxes, labels)
+    assert head.loss(out, target)["regression"] == pytest.approx(float(flat.loss(out, target)["regression"]))
+    assert sorted(target["labels"][target["mask"]].tolist()) == sorted(labels[0].tolist())
+
+
 def test_ego_status_changes_the_planner_parameters(debug_cfg, downstream_batch):
     with_status = _model(debug_cfg, tasks=("planning",), use_ego_status=True)
     without = _model(debug_cfg, tasks=("planning",))

@@ -18,6 +18,9 @@ measures it: the run's latest checkpoint and the label prior (fitted on every 4t
     python -m driveworld.experiment.diagnose runs/exp/worlds/pretrain/index.npz --score-run runs/pre \
         --split train --every 4
 
+``--zero-state`` scores the same run with zeros in place of the state BEV m(h~, s) in the decoder: what is lost on
+train clips and not on val is what the latent memorised of the training scenes.
+
 Which loss term trains which module? ``--grad-norms`` prints, for each weighted term of Eq. 3, the L2 norm of its
 gradient in each top-level module, averaged over one clip of each of ``--clips`` train scenes (in train mode, no
 augmentation): from ``--score-run RUN``'s latest checkpoint, or from the initialisation of ``--preset`` and
@@ -110,9 +113,15 @@ def probe(run: str | Path, n_clips: int) -> dict[str, float]:
             "pred_changes_without_images": float((blind["occupancy"][:, t].argmax(1) != pred).float().mean())}
 
 
-def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict[str, float]:
+def score_split(run: str | Path, index: str, split: str, every: int = 1,
+                zero_state: bool = False) -> dict[str, float]:
     """A pre-training run's occupancy scores on every ``every``-th clip of ``split`` (no augmentation), next to
-    the per-voxel majority prior's on the same clips (``prior_`` keys)."""
+    the per-voxel majority prior's on the same clips (``prior_`` keys).
+
+    ``zero_state``: score a DriveWorld run with zeros in place of the state BEV m(h~, s) in the decoder's fuse
+    (``decode_state=False`` at eval only), so that occupancy comes from b^ = z(b_t) alone. The drop from the normal
+    score is what the latent contributes to each frame: on train clips it includes what the latent memorised of the
+    training scenes, on val what carries to new ones (docs/results/pretrain.md, Run 15)."""
     from driveworld.data.collate import collate_clips
     from driveworld.pretrain import OccupancyEvaluator, default_dataset_factory
     from driveworld.train.numerics import resolve_amp
@@ -122,13 +131,20 @@ def score_split(run: str | Path, index: str, split: str, every: int = 1) -> dict
     # only ``index``'s clips: a run trained with data.extra_train is scored on the given index alone; eval mode
     # as the training loop evaluates: running BN statistics, posterior means, the latest frame's SSP
     cfg, model = _load_run(Path(run), [f"data.root={index}", "data.augment=false", "data.extra_train=[]"])
+    if zero_state:
+        if getattr(model, "ssp", None) is None or not getattr(model, "decode_state", False):
+            raise ValueError(f"--zero-state needs a DriveWorld run that decodes the state BEV next to Static Scene "
+                             f"Propagation; {run} has objective={cfg.objective!r}, model.ssp={cfg.model.ssp}, "
+                             f"model.decode_state={cfg.model.decode_state}")
+        model.decode_state = False
     dataset = default_dataset_factory(cfg, split)
     dataset.clips = dataset.clips[::every]
     device = torch.device("cpu")
     with torch.no_grad():
         scores = OccupancyEvaluator(dataset, collate_clips, device, 1, 0, resolve_amp(cfg.train.amp, device))(model)
     prior = occupancy_baselines(index, split=split, every=every, train_every=4, data=cfg.data)
-    return {"split": split, "clips": len(dataset), **{k: v for k, v in scores.items() if k.startswith("occ_")},
+    return {"split": split, "clips": len(dataset), "zero_state": zero_state,
+            **{k: v for k, v in scores.items() if k.startswith("occ_")},
             **{f"prior_{k[len('majority_'):]}": v for k, v in prior.items() if k.startswith("majority_")}}
 
 
@@ -238,6 +254,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--score-run", help="train nothing: score this pre-training run and the prior on --split")
     p.add_argument("--split", default="train", choices=("train", "val"))
     p.add_argument("--every", type=int, default=1, help="with --score-run: every k-th clip of the split")
+    p.add_argument("--zero-state", action="store_true", help="with --score-run: zeros in place of the state BEV "
+                   "m(h~, s) in the decoder (occupancy from b^ alone), to measure what the latent adds")
     p.add_argument("--grad-norms", action="store_true", help="train nothing: each loss term's gradient norm per "
                    "module, of --score-run's checkpoint or of a fresh --preset model")
     p.add_argument("--grad-paths", action="store_true", help="train nothing: the encoder's occupancy gradient "
@@ -257,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"| {term} | " + " | ".join(f"{row[m]:.3g}" for m in modules) + " |")
         return 0
     if args.score_run:
-        result = score_split(args.score_run, args.index, args.split, args.every)
+        result = score_split(args.score_run, args.index, args.split, args.every, zero_state=args.zero_state)
         print(json.dumps({k: v for k, v in result.items() if "IoU_" not in k}, indent=1))
         return 0
     if not args.out:

@@ -81,6 +81,8 @@ class DownstreamConfig:
     min_radius: int = 2  # detection Gaussian radius floor (cells)
     max_detections: int = 100
     score_threshold: float = 0.1
+    # detection and tracking losses normalised per CenterPoint task group (heads.detection.TASK_GROUPS)
+    task_groups: bool = False
     use_ego_status: bool = False
     loss: DownstreamLossConfig = field(default_factory=DownstreamLossConfig)
     init: str = "scratch"
@@ -291,7 +293,7 @@ def build_downstream(world_cfg: WorldModelConfig, cfg: DownstreamConfig) -> Down
     heads: dict[str, nn.Module] = {}
     if "detection" in cfg.tasks:
         heads["detection"] = DetectionHead(c, grid, cfg.channels, cfg.min_radius, cfg.max_detections,
-                                           cfg.score_threshold)
+                                           cfg.score_threshold, task_groups=cfg.task_groups)
     if "mapping" in cfg.tasks:
         heads["mapping"] = MappingHead(c, cfg.channels, cfg.map_size or (grid.ny, grid.nx))
     if "motion" in cfg.tasks:

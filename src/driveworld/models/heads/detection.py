@@ -7,7 +7,11 @@ channels: the centre's offset (dx, dy) inside the cell in cells, z, log w, log l
 vx, vy (ego frame, m/s over ground). Training targets come from the boxes of one frame: a Gaussian peak of
 value 1 at each box's centre cell in its class channel (CenterNet radius from the box size in cells, at
 least ``min_radius``), regression targets at the centre cells only. Losses: CenterNet's Gaussian focal loss
-and a code-weighted L1 (velocity weighted 0.2, as CenterPoint), both normalised by the number of boxes.
+and a code-weighted L1 (velocity weighted 0.2, as CenterPoint), both normalised by the number of boxes. With
+``task_groups`` both are computed per CenterPoint task group (``TASK_GROUPS``: car; truck and construction vehicle;
+bus and trailer; barrier; motorcycle and bicycle; pedestrian and traffic cone), each normalised by its own boxes, and
+summed over the groups, as CenterPoint's multi-group head does. Without it, the frequent classes' peaks dominate the
+normaliser and a rare class (the embedded world has 1.6 cars a keyframe against 8.7 pedestrians) gets little weight.
 Decoding: sigmoid, 3 x 3 max-pool peak extraction, top-K over classes x cells, a score threshold, then
 class-wise circle NMS with CenterPoint's nuScenes radii.
 
@@ -47,6 +51,10 @@ NMS_RADIUS: dict[str, float] = {
     "car": 4.0, "truck": 12.0, "construction_vehicle": 12.0, "bus": 10.0, "trailer": 10.0, "barrier": 1.0,
     "motorcycle": 0.85, "bicycle": 0.85, "pedestrian": 0.175, "traffic_cone": 0.175,
 }
+# CenterPoint's six nuScenes task groups (its multi-group head), the groups of ``DetectionHead(task_groups=True)``.
+TASK_GROUPS: tuple[tuple[str, ...], ...] = (
+    ("car",), ("truck", "construction_vehicle"), ("bus", "trailer"), ("barrier",), ("motorcycle", "bicycle"),
+    ("pedestrian", "traffic_cone"))
 _PRIOR = 0.1  # initial heatmap probability (focal-loss bias init, Lin et al. 2017)
 
 
@@ -109,12 +117,18 @@ class DetectionHead(nn.Module):
     Args:
         in_channels: BEV channels; grid: the BEV grid; channels: width of the conv blocks.
         min_radius: smallest Gaussian radius (cells); max_detections: top-K of the decoder;
-        score_threshold: decoded boxes below it are dropped; nms: apply circle NMS after the peaks.
+        score_threshold: decoded boxes below it are dropped; nms: apply circle NMS after the peaks;
+        task_groups: normalise the losses per CenterPoint task group (``TASK_GROUPS``) and sum the groups.
     """
 
     def __init__(self, in_channels: int, grid: BEVGrid, channels: int = 64, min_radius: int = 2,
-                 max_detections: int = 100, score_threshold: float = 0.1, nms: bool = True) -> None:
+                 max_detections: int = 100, score_threshold: float = 0.1, nms: bool = True,
+                 task_groups: bool = False) -> None:
         super().__init__()
+        self.task_groups = task_groups
+        group_of = {name: g for g, names in enumerate(TASK_GROUPS) for name in names}
+        self.register_buffer("group_of_class", torch.tensor([group_of[c] for c in NUSC_DETECTION_CLASSES]),
+                             persistent=False)
         self.grid = grid
         self.num_classes = len(NUSC_DETECTION_CLASSES)
         self.min_radius = min_radius
@@ -134,8 +148,9 @@ class DetectionHead(nn.Module):
         return {"heatmap": self.heatmap(x), "regression": self.regression(x)}
 
     def targets(self, boxes: torch.Tensor, labels: torch.Tensor) -> dict[str, torch.Tensor]:
-        """boxes (B, M, 9), labels (B, M) (-1: padding) -> heatmap (B, K, Y, X), regression (B, 10, Y, X) and
-        mask (B, Y, X) bool of centre cells. Boxes whose centre is off the grid are ignored."""
+        """boxes (B, M, 9), labels (B, M) (-1: padding) -> heatmap (B, K, Y, X), regression (B, 10, Y, X),
+        mask (B, Y, X) bool of centre cells and labels (B, Y, X) int64, the class of each centre cell's box (-1
+        elsewhere; of the later box where two share a cell). Boxes whose centre is off the grid are ignored."""
         g = self.grid
         b, device = boxes.shape[0], boxes.device
         iy, ix, on_grid = cell_index(boxes[..., :2], g)
@@ -160,15 +175,28 @@ class DetectionHead(nn.Module):
         regression[bi, iy, ix] = reg
         mask = torch.zeros(b, g.ny, g.nx, dtype=torch.bool, device=device)
         mask[bi, iy, ix] = True
+        cell_labels = torch.full((b, g.ny, g.nx), -1, dtype=torch.long, device=device)
+        cell_labels[bi, iy, ix] = lab
         return {"heatmap": heatmap.view(b, self.num_classes, g.ny, g.nx),
-                "regression": regression.permute(0, 3, 1, 2), "mask": mask}
+                "regression": regression.permute(0, 3, 1, 2), "mask": mask, "labels": cell_labels}
 
     def loss(self, outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """{"heatmap": focal loss, "regression": code-weighted L1 per box}."""
+        """{"heatmap": focal loss, "regression": code-weighted L1 per box}; with ``task_groups``, each is the sum
+        over the task groups of the group's loss normalised by the group's own boxes."""
         mask = targets["mask"]
         err = (outputs["regression"] - targets["regression"]).abs() * self.code_weights[:, None, None]
-        regression = err.permute(0, 2, 3, 1)[mask].sum() / mask.sum().clamp(min=1)
-        return {"heatmap": gaussian_focal_loss(outputs["heatmap"], targets["heatmap"]), "regression": regression}
+        err = err.permute(0, 2, 3, 1)  # (B, Y, X, 10)
+        if not self.task_groups:
+            regression = err[mask].sum() / mask.sum().clamp(min=1)
+            return {"heatmap": gaussian_focal_loss(outputs["heatmap"], targets["heatmap"]), "regression": regression}
+        cell_group = torch.where(mask, self.group_of_class[targets["labels"].clamp(min=0)], -1)
+        heatmap = regression = outputs["regression"].new_zeros(())
+        for g in range(len(TASK_GROUPS)):
+            channels = (self.group_of_class == g).nonzero(as_tuple=True)[0]
+            heatmap = heatmap + gaussian_focal_loss(outputs["heatmap"][:, channels], targets["heatmap"][:, channels])
+            cells = cell_group == g
+            regression = regression + err[cells].sum() / cells.sum().clamp(min=1)
+        return {"heatmap": heatmap, "regression": regression}
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, torch.Tensor]) -> list[Detections]:
