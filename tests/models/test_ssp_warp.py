@@ -336,3 +336,35 @@ def test_fuse_init_static_starts_as_b_hat_and_changes_nothing_else(debug_cfg):
         dataclasses.replace(debug_cfg, ssp_fuse_init="identity")
     with pytest.raises(ValueError, match="ssp_fuse_init"):
         dataclasses.replace(debug_cfg, ssp=False, ssp_fuse_init="static")
+
+
+def test_state_dropout_zeroes_the_state_bev_of_whole_clips_in_training_only(debug_cfg, synthetic_batch):
+    cfg = dataclasses.replace(debug_cfg, ssp_frame="own")
+    torch.manual_seed(0)
+    full = build_world_model(cfg)
+    dropped = build_world_model(dataclasses.replace(cfg, state_dropout=0.5))
+    zeroed = build_world_model(dataclasses.replace(cfg, decode_state=False))
+    dropped.load_state_dict(full.state_dict())
+    zeroed.load_state_dict(full.state_dict())
+    batch = synthetic_batch(cfg, batch_size=8)
+    for model in (full, dropped, zeroed):
+        model.train()
+        for module in model.modules():  # z's BatchNorm would mix the clips of a batch: keep its running stats
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+    dropped.frame_generator.manual_seed(3)
+    kept = torch.rand(8, generator=torch.Generator().manual_seed(3)) >= 0.5
+    assert 0 < int(kept.sum()) < 8  # this seed keeps some clips and drops others
+    out, with_state, without = (_occupancy(m, batch) for m in (dropped, full, zeroed))
+    torch.testing.assert_close(out[kept], with_state[kept])  # kept clips read m(h~, s) in every frame
+    torch.testing.assert_close(out[~kept], without[~kept])  # dropped clips decode from b^ alone
+    # eval always reads the state BEV
+    dropped.eval()
+    full.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(_occupancy(dropped, batch), _occupancy(full, batch))
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="state_dropout"):
+            dataclasses.replace(cfg, state_dropout=bad)
+    with pytest.raises(ValueError, match="state_dropout"):
+        dataclasses.replace(cfg, decode_state=False, state_dropout=0.5)

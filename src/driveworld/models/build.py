@@ -130,6 +130,11 @@ class WorldModelConfig:
     # A diagnostic ablation, not in the paper: it asks what the state BEV costs or adds (docs/results/pretrain.md,
     # Run 10). The latent still trains through the KL and the action L1.
     decode_state: bool = True
+    # Training only: the share of clips whose state BEV m(h~, s) is zeroed in the decoder's fuse (all their frames;
+    # not rescaled, as a modality dropout), so that b^ must carry their occupancy. Eval always reads the state BEV.
+    # Not in the paper: an opt-in regulariser against the latent memorising the training scenes, which it does and
+    # which does not transfer (docs/results/pretrain.md Run 15). Needs ssp=True and decode_state=True.
+    state_dropout: float = 0.0
     dmb: bool = True
     mln: bool = True
     task_prompt: bool = True
@@ -170,6 +175,12 @@ class WorldModelConfig:
         if self.ssp_mask_imagined and (self.ssp_detach_imagined or self.ssp_imagine_warp):
             raise ValueError("ssp_mask_imagined removes the imagined frames' b^, so ssp_detach_imagined and "
                              "ssp_imagine_warp would change nothing: set only one of them")
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"state_dropout is the share of training clips decoded without the state BEV: it must be "
+                             f"in [0, 1), got {self.state_dropout}")
+        if self.state_dropout > 0 and not (self.ssp and self.decode_state):
+            raise ValueError("state_dropout zeroes the state BEV m(h~, s) next to b^: it needs ssp=True and "
+                             "decode_state=True")
         if not self.decode_state and not self.ssp:
             raise ValueError("decode_state=False decodes occupancy from Static Scene Propagation's b^ alone: it "
                              "needs ssp=True")
@@ -257,7 +268,7 @@ def build_world_model(cfg: WorldModelConfig) -> DriveWorld:
         if cfg.ssp else None,
         velocity_head=VelocityHead(c, m.num_objects) if cfg.mln else None,
         seed=cfg.seed,
-        decode_state=cfg.decode_state,
+        decode_state=cfg.decode_state, state_dropout=cfg.state_dropout,
     )
 
 

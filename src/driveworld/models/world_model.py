@@ -58,18 +58,25 @@ class DriveWorld(nn.Module):
         prompt: task prompts, or None.
         seed: seed of ``frame_generator`` (checkpoint its state to resume SSP frame draws exactly).
         decode_state: False decodes occupancy from b^ alone (a zero map for m(h~, s)): a diagnostic ablation.
+        state_dropout: in training, the probability that a clip decodes with a zero map for m(h~, s) (drawn from
+            ``frame_generator``); eval always reads it.
     """
 
     def __init__(self, encoder: BEVEncoder, mssm: MSSM, state_decoder: AdaINBEVGenerator,
                  occupancy_head: OccupancyHead, policy: PolicyHead, grid: BEVGrid, loss: LossConfig,
                  ssp: StaticScenePropagation | None = None, velocity_head: VelocityHead | None = None,
-                 prompt: TaskPrompt | None = None, seed: int = 0, decode_state: bool = True) -> None:
+                 prompt: TaskPrompt | None = None, seed: int = 0, decode_state: bool = True,
+                 state_dropout: float = 0.0) -> None:
         super().__init__()
         if (mssm.mln is None) != (velocity_head is None):
             raise ValueError("the MLN reads the velocity head's estimates: give both or neither")
         if not decode_state and ssp is None:
             raise ValueError("decode_state=False decodes occupancy from b^ alone: it needs Static Scene Propagation")
+        if state_dropout > 0 and (ssp is None or not decode_state):
+            raise ValueError("state_dropout zeroes the state BEV next to b^: it needs Static Scene Propagation and "
+                             "decode_state=True")
         self.decode_state = decode_state
+        self.state_dropout = state_dropout
         self.encoder = encoder
         self.mssm = mssm
         self.state_decoder = state_decoder
@@ -116,6 +123,9 @@ class DriveWorld(nn.Module):
         b, f = features.shape[:2]
         if self.decode_state:
             bev = self.state_decoder(features.flatten(0, 1))
+            if self.training and self.state_dropout > 0:
+                keep = torch.rand(b, generator=self.frame_generator) >= self.state_dropout
+                bev = bev * keep.to(bev)[:, None].expand(b, f).reshape(-1, 1, 1, 1)
         else:  # the same fuse as with m, fed zeros: only the state BEV's contribution is gone
             bev = static.new_zeros(static.flatten(0, 1).shape)
         if static is not None:
