@@ -34,6 +34,11 @@ def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
     assert "pretrain" not in result["rows"][0]
     pre = result["rows"][2]["pretrain"]
     assert pre["steps"] == SMOKE.pretrain_steps and pre["wall_s"] > 0 and "occ_miou_t0" in pre["eval"]
+    # the cost names the machine it was measured on, one segment per invocation
+    (segment,) = pre["segments"]
+    assert segment["steps"] == SMOKE.pretrain_steps and math.isclose(segment["wall_s"], pre["wall_s"])
+    assert segment["machine"]["threads"] == 1 and segment["machine"]["cpu"] and "load_avg_1m_end" in \
+        segment["machine"]
     assert result["rows"][1]["pretrain"]["run"] != pre["run"] == result["rows"][3]["pretrain"]["run"]
     ego = yaml.safe_load((smoke_out / "finetune" / result["rows"][3]["finetune"][0]["run"].rsplit("/", 1)[1] /
                           "config.yaml").read_text())
@@ -51,6 +56,8 @@ def test_main_runs_every_row_and_seed_and_writes_the_report(smoke_out):
     assert result["baselines"]["all_free_occ_iou_t0"] == 0.0 and "majority_occ_IoU_driveable_surface_t0" in \
         result["baselines"]
     assert "label prior: per-voxel majority" in md and "| driveable_surface |" in md
+    assert f"- {pre['run'].rsplit('/', 1)[1]}: {SMOKE.pretrain_steps} steps at " in md
+    assert f"on {segment['machine']['cpu']} (cpu, 1 threads of " in md
 
 
 def test_a_second_invocation_reuses_every_finished_run(smoke_out, capsys):
@@ -107,6 +114,24 @@ def test_interrupted_runs_resume_and_unstarted_ones_restart(tmp_path):
     (empty / "sub").mkdir(parents=True)
     assert runner._prepare_run_dir(empty, cfg) is False and not empty.exists()
     assert runner._prepare_run_dir(tmp_path / "absent", cfg) is False
+
+
+def test_a_resumed_run_costs_every_segment_and_names_each_machine(tmp_path):
+    run = tmp_path / "pretrain" / "driveworld_p3"
+    run.mkdir(parents=True)
+    with pytest.raises(runner.ExperimentInterrupted, match="stopped at step 2"):
+        runner._timed(run, lambda: {"step": 2, "status": "interrupted"})
+    runner._timed(run, lambda: {"step": 3, "status": "completed"})
+    cost = json.loads((run / "cost.json").read_text())
+    assert [s["steps"] for s in cost["segments"]] == [2, 3] and cost["steps"] == 3
+    assert math.isclose(cost["wall_s"], sum(s["wall_s"] for s in cost["segments"]))
+    pre = {"run": str(run), **cost}
+    text = report.machines_text({"rows": [{"pretrain": pre}]})
+    assert text.count("driveworld_p3:") == 1 and "2 steps at " in text and "; then 3 steps at " in text
+    # a cost written before segments were recorded is reported as such, not as an unknown machine
+    old = {"run": str(run), "wall_s": 60.0, "steps": 3}
+    assert "driveworld_p3: machine not recorded" in report.machines_text({"rows": [{"pretrain": old}]})
+    assert report.machines_text({"rows": [{"name": "scratch"}]}) == ""
 
 
 def test_a_run_locked_by_another_process_is_waited_for(tmp_path):

@@ -182,9 +182,16 @@ def _proc_status_gb(field: str) -> float | None:
     return int(match.group(1)) * 1e3 / 1e9 if match else None
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (``platform.processor()`` is empty on most Linux builds)."""
+    cpuinfo = Path("/proc/cpuinfo")
+    match = re.search(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), re.M) if cpuinfo.exists() else None
+    return match.group(1).strip() if match else "unknown"
+
+
 def machine() -> dict[str, object]:
     """What the numbers were measured on: device, threads, and the load average (other jobs skew timings)."""
-    info: dict[str, object] = {"device": str(default_device()), "torch": torch.__version__,
+    info: dict[str, object] = {"device": str(default_device()), "cpu": cpu_model(), "torch": torch.__version__,
                                "threads": torch.get_num_threads(), "cpus": os.cpu_count(),
                                "native_bf16": native_bf16(default_device())}
     if torch.cuda.is_available():

@@ -186,6 +186,32 @@ def sizes_text(result: dict) -> str:
     return "\n".join(parts)
 
 
+def _where(m: dict) -> str:
+    bf16 = "native bf16" if m.get("native_bf16") else "no native bf16"
+    gpu = f", {m['gpu']}" if m.get("gpu") else ""
+    return f"{m.get('cpu', 'unknown CPU')}{gpu} ({m.get('device', '?')}, {m.get('threads')} threads of " \
+        f"{m.get('cpus')} CPUs, {bf16})"
+
+
+def machines_text(result: dict) -> str:
+    """Where each pre-training run's wall time was measured: machine and 1-minute load average at the start and
+    end of each segment (a load above the thread count means other jobs shared the cores). Runs timed before
+    cost.json recorded segments say so."""
+    lines = []
+    for pre in _pretrain_runs(result):
+        name = Path(pre["run"]).name
+        segments = pre.get("segments")
+        if not segments:
+            if "wall_s" in pre:
+                lines.append(f"- {name}: machine not recorded")
+            continue
+        parts = [f"{s['steps']} steps at {s['wall_s'] / 60:.1f} min on {_where(s['machine'])}, load "
+                 f"{s['machine'].get('load_avg_1m', '?')} -> {s['machine'].get('load_avg_1m_end', '?')}"
+                 for s in segments]
+        lines.append(f"- {name}: " + "; then ".join(parts))
+    return "Pre-training wall times were measured as follows:\n\n" + "\n".join(lines) + "\n" if lines else ""
+
+
 def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
@@ -193,6 +219,8 @@ def markdown(result: dict, command: str) -> str:
             f"pre-training and {b['finetune_steps']} fine-tuning steps, fine-tuning seeds {seeds}\n\n"
             f"```bash\n{command}\n```\n\nData (pre-training runs use seed 0; each fine-tuning seed also picks "
             f"the kept scenes of a fraction < 1):\n\n{sizes_text(result)}\n")
+    where = machines_text(result)
+    head += f"\n{where}" if where else ""
     body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result),
             "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result)}[name]()
     pre = pretrain_table(result)

@@ -135,13 +135,21 @@ def run_lock(run: Path, say: Say = _say) -> Iterator[None]:
 
 
 def _timed(run: Path, fn: Callable[[], dict]) -> dict:
-    """Run ``fn`` and add its wall time to ``run/cost.json`` (summed over resumed segments)."""
+    """Run ``fn`` and add its wall time to ``run/cost.json`` (summed over resumed segments). Each segment also
+    records the machine it ran on and the 1-minute load average at its start and end, since a wall time means
+    little without the CPU and the other jobs beside it."""
+    from driveworld.bench.peak import machine
+
     cost_path = run / "cost.json"
-    before = json.loads(cost_path.read_text())["wall_s"] if cost_path.is_file() else 0.0
-    start = time.monotonic()
+    before = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
+    start, where = time.monotonic(), machine()
     result = fn()
+    wall = time.monotonic() - start
+    where["load_avg_1m_end"] = machine().get("load_avg_1m")
+    segments = [*before.get("segments", []), {"wall_s": wall, "steps": result["step"], "machine": where}]
     # written for an interrupted segment too, so that a resumed run's cost counts every segment
-    atomic_write_json(cost_path, {"wall_s": before + time.monotonic() - start, "steps": result["step"]})
+    atomic_write_json(cost_path, {"wall_s": before.get("wall_s", 0.0) + wall, "steps": result["step"],
+                                  "segments": segments})
     if result["status"] != "completed":
         raise ExperimentInterrupted(f"{run} stopped at step {result['step']} ({result['status']}); run the "
                                     f"same command again to resume it")
