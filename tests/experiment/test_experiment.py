@@ -132,6 +132,14 @@ def test_a_resumed_run_costs_every_segment_and_names_each_machine(tmp_path):
     old = {"run": str(run), "wall_s": 60.0, "steps": 3}
     assert "driveworld_p3: machine not recorded" in report.machines_text({"rows": [{"pretrain": old}]})
     assert report.machines_text({"rows": [{"name": "scratch"}]}) == ""
+    # resuming such a run keeps its earlier time as a segment of unknown machine
+    (run / "cost.json").write_text(json.dumps({"wall_s": 60.0, "steps": 2}))
+    runner._timed(run, lambda: {"step": 3, "status": "completed"})
+    cost = json.loads((run / "cost.json").read_text())
+    assert cost["segments"][0] == {"wall_s": 60.0, "steps": 2, "machine": None} and len(cost["segments"]) == 2
+    assert math.isclose(cost["wall_s"], 60.0 + cost["segments"][1]["wall_s"])
+    text = report.machines_text({"rows": [{"pretrain": {"run": str(run), **cost}}]})
+    assert "to step 2: 1.0 min, machine not recorded; then 3 steps at " in text
 
 
 def test_a_run_locked_by_another_process_is_waited_for(tmp_path):

@@ -205,7 +205,8 @@ def machines_text(result: dict) -> str:
             if "wall_s" in pre:
                 lines.append(f"- {name}: machine not recorded")
             continue
-        parts = [f"{s['steps']} steps at {s['wall_s'] / 60:.1f} min on {_where(s['machine'])}, load "
+        parts = [f"to step {s['steps']}: {s['wall_s'] / 60:.1f} min, machine not recorded" if not s["machine"] else
+                 f"{s['steps']} steps at {s['wall_s'] / 60:.1f} min on {_where(s['machine'])}, load "
                  f"{s['machine'].get('load_avg_1m', '?')} -> {s['machine'].get('load_avg_1m_end', '?')}"
                  for s in segments]
         lines.append(f"- {name}: " + "; then ".join(parts))

@@ -146,7 +146,10 @@ def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     result = fn()
     wall = time.monotonic() - start
     where["load_avg_1m_end"] = machine().get("load_avg_1m")
-    segments = [*before.get("segments", []), {"wall_s": wall, "steps": result["step"], "machine": where}]
+    # a cost.json from before segments were recorded keeps its time as one segment of unknown machine
+    earlier = before.get("segments", [{"wall_s": before["wall_s"], "steps": before.get("steps"), "machine": None}]
+                         if "wall_s" in before else [])
+    segments = [*earlier, {"wall_s": wall, "steps": result["step"], "machine": where}]
     # written for an interrupted segment too, so that a resumed run's cost counts every segment
     atomic_write_json(cost_path, {"wall_s": before.get("wall_s", 0.0) + wall, "steps": result["step"],
                                   "segments": segments})
