@@ -29,7 +29,7 @@ import torch
 from driveworld.models.build import PRESETS, WorldModelConfig, preset
 
 from .compare import bench_pooling, compare_lss, compare_rssm, compare_sca, pooling_step_ab
-from .peak import DTYPES, autocast_peak, default_device, machine, measure_peaks
+from .peak import DTYPES, autocast_peak, default_device, load_avg_1m, machine, measure_peaks
 from .step import Step, bench_step, pooling_inputs
 
 TARGETS = {"bf16_mfu": 0.40, "bev_pool_share": 0.05, "loader_ratio": 5.0}
@@ -153,7 +153,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         for name, compare in compares.items():
             if getattr(args, name):
                 report[name] = compare(device, **_compare_options(name, args))
-        report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
+        report["machine"]["load_avg_1m_end"] = load_avg_1m()
         return report
     cfg = resolve_config(args)
     dtypes = tuple(DTYPES) if args.dtype == "both" else (args.dtype,)
@@ -172,7 +172,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
                                      "peak_mem_gb": run["peak_mem_gb"],
                                      "backbone_chunk": step.model.encoder.backbone_chunk,
                                      "norm_eval": cfg.encoder.norm_eval})
-        report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
+        report["machine"]["load_avg_1m_end"] = load_avg_1m()
         return report
     peaks = measure_peaks(device, dtypes, quick=args.preset == "debug")
     report["peak"] = peaks
@@ -219,7 +219,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
             data["sim_ratio_to_training_frames"] = data["sim_frames_per_s"] / consumed
         report["data"] = data
     report["targets"] = _targets(report, runs)
-    report["machine"]["load_avg_1m_end"] = machine().get("load_avg_1m")
+    report["machine"]["load_avg_1m_end"] = load_avg_1m()
     return report
 
 

@@ -189,6 +189,11 @@ def cpu_model() -> str:
     return match.group(1).strip() if match else "unknown"
 
 
+def load_avg_1m() -> float | None:
+    """The 1-minute load average (None where the OS has none): above the thread count, other jobs shared the cores."""
+    return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
+
+
 def machine() -> dict[str, object]:
     """What the numbers were measured on: device, threads, and the load average (other jobs skew timings)."""
     info: dict[str, object] = {"device": str(default_device()), "cpu": cpu_model(), "torch": torch.__version__,
@@ -196,6 +201,6 @@ def machine() -> dict[str, object]:
                                "native_bf16": native_bf16(default_device())}
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name()
-    if hasattr(os, "getloadavg"):
-        info["load_avg_1m"] = round(os.getloadavg()[0], 2)
+    if (load := load_avg_1m()) is not None:
+        info["load_avg_1m"] = load
     return info

@@ -138,14 +138,14 @@ def _timed(run: Path, fn: Callable[[], dict]) -> dict:
     """Run ``fn`` and add its wall time to ``run/cost.json`` (summed over resumed segments). Each segment also
     records the machine it ran on and the 1-minute load average at its start and end, since a wall time means
     little without the CPU and the other jobs beside it."""
-    from driveworld.bench.peak import machine
+    from driveworld.bench.peak import load_avg_1m, machine
 
     cost_path = run / "cost.json"
     before = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
     start, where = time.monotonic(), machine()
     result = fn()
     wall = time.monotonic() - start
-    where["load_avg_1m_end"] = machine().get("load_avg_1m")
+    where["load_avg_1m_end"] = load_avg_1m()
     # a cost.json from before segments were recorded keeps its time as one segment of unknown machine
     earlier = before.get("segments", [{"wall_s": before["wall_s"], "steps": before.get("steps"), "machine": None}]
                          if "wall_s" in before else [])
