@@ -34,6 +34,22 @@ def sample_bev(features: torch.Tensor, xy: torch.Tensor, grid: BEVGrid) -> torch
     return F.grid_sample(features, coords, mode="bilinear", align_corners=False)[..., 0].transpose(1, 2)
 
 
+def warp_bev(features: torch.Tensor, dst2src: torch.Tensor, grid: BEVGrid) -> torch.Tensor:
+    """Resample BEV features (B, C, Y, X) given in a source ego frame onto a destination frame's grid: the
+    ego-motion alignment of a previous frame's BEV to the current one (BEVDet4D's ``shift_feature``, BEVFormer's
+    ``prev_bev`` alignment before temporal self-attention).
+
+    dst2src (B, 4, 4) maps destination ego coordinates to source ones; each destination cell centre is moved
+    into the source frame and sampled bilinearly (0 where it falls off the source grid). Only the planar part
+    (x, y, yaw) of the pose is used: BEV features have no height axis. The identity pose returns the input.
+    """
+    b = features.shape[0]
+    centres = grid.cell_centres(features.device).to(dst2src.dtype).view(1, -1, 2).expand(b, -1, -1)
+    xy = (dst2src[:, None, :2, :2] @ centres[..., None])[..., 0] + dst2src[:, None, :2, 3]
+    coords = normalised_coords(xy, grid).view(b, grid.ny, grid.nx, 2).to(features.dtype)
+    return F.grid_sample(features, coords, mode="bilinear", align_corners=False)
+
+
 def cell_index(xy: torch.Tensor, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(..., 2) metric points -> integer (iy, ix) cells (...) and a (...) bool mask of points on the grid."""
     ix = torch.floor((xy[..., 0] - grid.x_range[0]) / grid.dx).long()
