@@ -213,3 +213,19 @@ def test_report_files_are_written(tmp_path):
     paths = report.write_report(_fake({"scratch": [0.1, 0.2], "driveworld": [0.3]}, "scale"), tmp_path, "cmd")
     assert json.loads(paths["json"].read_text())["command"] == "cmd"
     assert "| 100% | 75% |" in paths["md"].read_text() and paths["png"].stat().st_size > 0
+
+
+def test_temporal_compares_single_frame_and_temporal_fine_tuning_without_a_pretraining_world(tmp_path):
+    out = tmp_path / "exp"
+    assert main(["--threads", "1", "experiment", "temporal", "--budget", "smoke", "--seeds", "1", "--out",
+                 str(out)]) == 0
+    assert not (out / "worlds" / "pretrain").exists() and not (out / "pretrain").exists()
+    result = json.loads((out / "temporal.json").read_text())
+    assert [r["name"] for r in result["rows"]] == ["single_frame", "temporal"] and "pretrain" not in result["sizes"]
+    for row, temporal in zip(result["rows"], (False, True), strict=True):
+        (f,) = row["finetune"]
+        assert {"mAP", "mAVE", "minADE", "L2_avg"} <= set(f), f
+        cfg = yaml.safe_load((Path(f["run"]) / "config.yaml").read_text())
+        assert cfg["downstream"]["temporal"] is temporal and cfg["downstream"]["init"] == "scratch"
+    md = (out / "temporal.md").read_text()
+    assert "| Temporal (T observed frames) |" in md and "mAVE↓" in md and "Pre-training runs" not in md

@@ -1,8 +1,9 @@
-"""``driveworld experiment {main,ablation,scale}``: the paper's relative claims, measured on the embedded world.
+"""``driveworld experiment {main,ablation,scale,temporal}``: the paper's relative claims, on the embedded world.
 
     driveworld experiment main --budget cpu --seeds 3 --out runs/exp        # Tabs. 3-8: scratch / 3D occ / DriveWorld
     driveworld experiment ablation --budget cpu --seeds 3 --out runs/exp    # Tab. 1
     driveworld experiment scale --budget cpu --seeds 3 --out runs/exp       # Tab. 2
+    driveworld experiment temporal --budget cpu --seeds 3 --out runs/exp    # temporal vs single-frame fine-tuning
     driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
 
 The three share worlds and the runs they have in common when given the same ``--out``; running a command again

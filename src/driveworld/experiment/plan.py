@@ -3,8 +3,9 @@
 The paper's claims are relative (Sec. 4): 4D pre-training helps more than none and more than single-frame 3D
 occupancy pre-training (Tabs. 3-8, "+ OccNet" vs "+ DriveWorld"); the ablation of Tab. 1 (RSSM, then MSSM with
 SSP, + DMB, + MLN, + Task Prompt); and the data scales of Tab. 2 (pre-training 0 / 50 / 100 %, fine-tuning
-75 / 100 %). Every row is a pre-training (or none) followed by the same fine-tuning recipe -- steps, data, seeds,
-evaluation -- so rows differ only in the initialisation of the encoder and the Task Prompt network.
+75 / 100 %). ``temporal`` is ours: temporal fine-tuning against the single-frame baseline. Every row is a
+pre-training (or none) followed by the same fine-tuning recipe -- steps, data, seeds, evaluation -- so rows differ
+only in the initialisation of the encoder and the Task Prompt network (``temporal``: in the fine-tuning model).
 
 Data, as the paper (pre-training on OpenScene's 120 h, fine-tuning on nuScenes' labelled train split): two
 worlds from different seeds, hence different towns. The *pre-training world* (its "train" split) is used only to
@@ -113,6 +114,15 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("driveworld_half", "50 / 100", HALF),
         Row("driveworld_ft75", "100 / 75", FULL, finetune_fraction=0.75),
         Row("driveworld", "100 / 100", FULL),
+    ),
+    # Temporal fine-tuning (BEVDet4D-style fusion of the previous observed frames' BEV with LSS; BEVFormer's temporal
+    # self-attention with its encoder) against the single-frame baseline, from scratch: what the T observed frames
+    # buy box velocities (mAVE), motion forecasting and planning. No pre-training run, so no pre-training world.
+    "temporal": (
+        Row("single_frame", "Single frame (last observed frame)", None, finetune=("downstream.temporal=false",),
+            tag="single"),
+        Row("temporal", "Temporal (T observed frames)", None, finetune=("downstream.temporal=true",),
+            tag="temporal"),
     ),
 }
 

@@ -5,6 +5,8 @@
 * ablation: paper Tab. 1 (check marks for RSSM / SSP / DMB / MLN / Task Prompt; detection mAP, NDS; tracking
   AMOTA, AMOTP; mapping IoU-lane, IoU-road = our "lanes" and "drivable" layers).
 * scale: paper Tab. 2 (pre-training %, fine-tuning %; detection and tracking) plus mapping and planning.
+* temporal: single-frame against temporal fine-tuning, on what the earlier frames can inform: box velocity (mAVE),
+  detection, tracking, motion forecasting and planning.
 Every table also lists each pre-training run's occupancy scores (mIoU / IoU now and at the last imagined step).
 """
 
@@ -27,9 +29,10 @@ SUMMARY = (("mAP", "mAP↑", True, 1), ("NDS", "NDS↑", True, 1), ("AMOTA", "AM
            ("VPQ_n", "VPQ-n %↑", True, 100), ("L2_avg", "L2 avg↓", False, 1), ("col_avg", "Col. avg %↓", False, 100))
 ABLATION = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_lanes", "IoU_drivable")
 SCALE = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_drivable", "L2_avg")
+TEMPORAL = ("mAP", "NDS", "mAVE", "AMOTA", "minADE", "minFDE", "EPA", "L2_avg", "col_avg")
 PLOTTED = ("mAP", "NDS", "AMOTA", "IoU_drivable", "minADE", "L2_avg")
 _SCALE = {key: scale for key, _, _, scale in SUMMARY}
-_HEADER = {key: header for key, header, _, _ in SUMMARY}
+_HEADER = {key: header for key, header, _, _ in SUMMARY} | {"mAVE": "mAVE↓"}
 
 
 def seed_values(row: dict, key: str) -> list[float]:
@@ -224,6 +227,11 @@ def machines_text(result: dict) -> str:
     return "Pre-training wall times were measured as follows:\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
+def temporal_table(result: dict) -> str:
+    header = ["Fine-tuning", *(_HEADER[k] for k in TEMPORAL)]
+    return _table(header, [[r["label"], *(row_cell(r, k) for k in TEMPORAL)] for r in result["rows"]])
+
+
 def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
@@ -234,7 +242,8 @@ def markdown(result: dict, command: str) -> str:
     where = machines_text(result)
     head += f"\n{where}" if where else ""
     body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result),
-            "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result)}[name]()
+            "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result),
+            "temporal": lambda: temporal_table(result)}[name]()
     pre = pretrain_table(result)
     if pre:
         pre += "\n\n" + per_class_table(result)

@@ -261,7 +261,9 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
         raise ConfigError("--seeds must be >= 1")
     out = Path(out)
     rows = EXPERIMENTS[name]
-    pre_index = ensure_world(budget, "pretrain", out, say, generate=train)
+    # an experiment whose rows all fine-tune from scratch (``temporal``) needs no pre-training world
+    pretrains = any(row.pretraining is not None for row in rows)
+    pre_index = ensure_world(budget, "pretrain", out, say, generate=train) if pretrains else None
     ft_index = ensure_world(budget, "finetune", out, say, generate=train)
     pre_runs: dict[str, Path] = {}
     for row in rows:
@@ -292,8 +294,9 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
             "baselines": baselines, "rows": results}
 
 
-def data_sizes(budget: Budget, pre_index: Path, ft_index: Path) -> dict:
-    """Scenes and clips of the three splits (pre-training, fine-tuning, evaluation) for the report."""
+def data_sizes(budget: Budget, pre_index: Path | None, ft_index: Path) -> dict:
+    """Scenes and clips of the three splits (pre-training, fine-tuning, evaluation) for the report; no pre-training
+    entry without a pre-training world (``pre_index`` None)."""
     from driveworld.data.dataset import ClipDataset
 
     cfg = run_preset(budget.model_preset)
@@ -301,6 +304,8 @@ def data_sizes(budget: Budget, pre_index: Path, ft_index: Path) -> dict:
     sizes = {}
     for key, index, split in (("pretrain", pre_index, "train"), ("finetune", ft_index, "train"),
                               ("evaluation", ft_index, "val")):
+        if index is None:
+            continue
         try:
             ds = ClipDataset(index, T=t, L=horizon, split=split, image_size=cfg.data.image_size,
                              occ_size=cfg.data.occ_size, augment=False)
