@@ -217,15 +217,26 @@ def run_evaluate(ckpt: str | Path, data: str | None = None, out: str | Path | No
 
 
 def load_config_text(text: str | None, ckpt: Path) -> RunConfig:
-    """The run configuration stored with a checkpoint, else the run directory's config.yaml."""
+    """The run configuration stored with a checkpoint, else the run directory's config.yaml. A run saved before
+    ``downstream.temporal`` existed was single-frame: its config gets ``temporal=false``, not today's default."""
     if text:
         from driveworld.config import from_yaml
 
-        return from_yaml(text)
+        return _as_saved(from_yaml(text), text)
     for candidate in (ckpt / "config.yaml", ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml"):
         if candidate.is_file():
-            return load_config(candidate)
+            return _as_saved(load_config(candidate), candidate.read_text())
     raise CheckpointError(f"{ckpt}: no configuration stored with the checkpoint and no config.yaml beside it")
+
+
+def _as_saved(cfg: RunConfig, text: str) -> RunConfig:
+    import yaml
+
+    stored = (yaml.safe_load(text) or {}).get("downstream")
+    if isinstance(stored, dict) and "temporal" not in stored:
+        log.info("the run's configuration predates downstream.temporal: loading it as the single-frame model")
+        return apply_overrides(cfg, ["downstream.temporal=false"])
+    return cfg
 
 
 # --- command line ------------------------------------------------------------------------------------------

@@ -169,8 +169,9 @@ class EgoMLPPolicy:
 
 class FineTunedPolicy:
     """A ``driveworld finetune`` run with a planning head: the encoder sees the last T rendered frames (a rolling
-    buffer: the first frame repeated until T have been seen), the head gets the route command and, if it was
-    trained with it, the ego status (speed, steering, acceleration)."""
+    buffer: the first frame repeated until T have been seen), with their rear-axle poses (``keys.EGO2GLOBAL``)
+    for a temporal model's ego-motion alignment, the head gets the route command and, if it was trained with it,
+    the ego status (speed, steering, acceleration)."""
 
     needs_images = True
 
@@ -221,7 +222,8 @@ class FineTunedPolicy:
             ks.append(k)
             es.append(e)
         st = obs.status[-1]
-        return np.asarray(imgs, np.float32), np.asarray(ks), np.asarray(es), [st[0], st[3]], int(obs.t * 1e6)
+        return (np.asarray(imgs, np.float32), np.asarray(ks), np.asarray(es), [st[0], st[3]], int(obs.t * 1e6),
+                ego2global(obs.pose))
 
     def plan(self, obs: Observation) -> np.ndarray:
         from driveworld import keys
@@ -236,6 +238,7 @@ class FineTunedPolicy:
                  keys.CAM2EGO: torch.from_numpy(np.stack([f[2] for f in frames]).astype(np.float32))[None],
                  keys.ACTIONS: torch.tensor([[f[3] for f in frames]], dtype=torch.float32),
                  keys.TIMESTAMPS: torch.tensor([stamps], dtype=torch.int64),
+                 keys.EGO2GLOBAL: torch.from_numpy(np.stack([f[5] for f in frames]).astype(np.float64))[None],
                  keys.COMMAND: torch.full((1, self.T), obs.command, dtype=torch.int64)}
         with torch.no_grad():
             return self.model.predict(batch)["plan"][0].numpy().astype(np.float64)

@@ -5,10 +5,13 @@ the prompt network and every head learn. Prompt conditioning follows the supplem
 each head, the BEV features get that task's prompt map q(g(p_text)) (C, Y, X) added, the same operation the
 world model applies before its occupancy decoder, so the pre-trained prompt network transfers unchanged.
 
-Frames: the encoder is single-frame. It runs on the last observed frame, whose labels the detection, mapping,
-motion, occupancy and planning targets describe, and on all T observed frames when tracking is enabled:
+Frames: the heads read the BEV of the last observed frame, whose labels the detection, mapping, motion,
+occupancy and planning targets describe, and, when tracking is enabled, the BEV of every observed frame:
 tracking runs the detection head with the "tracking" prompt on every observed frame (trained on each frame's
-boxes) and ``eval.downstream`` links those detections over time with ``heads.tracking``.
+boxes) and ``eval.downstream`` links those detections over time with ``heads.tracking``. With
+``DownstreamConfig.temporal`` (the default) the BEV of frame t is temporal, from frames <= t (``models.temporal``:
+BEVFormer's chained temporal self-attention for an encoder that has it, BEVDet4D's ego-motion-aligned fusion
+otherwise), so velocities, forecasts and plans see motion; ``temporal=false`` is the single-frame baseline.
 
 The tasks form a cascade, as in UniAD: tracking and motion need detection (motion forecasts detected agents at
 evaluation), occupancy needs detection and motion (its instances are forecast agents). ``DownstreamConfig``
@@ -37,6 +40,7 @@ from driveworld.models.heads.motion import MotionHead
 from driveworld.models.heads.occupancy import FutureOccupancyHead, assign_instances, future_instances, is_vehicle
 from driveworld.models.heads.planning import PlanningHead
 from driveworld.models.prompt import TaskPrompt
+from driveworld.models.temporal import TemporalFusion, encode_chained, encode_fused, encode_single
 from driveworld.models.view_transform import BEVGrid
 
 log = logging.getLogger(__name__)
@@ -87,9 +91,14 @@ class DownstreamConfig:
     loss: DownstreamLossConfig = field(default_factory=DownstreamLossConfig)
     init: str = "scratch"
     fraction: float = 1.0
+    # Temporal fine-tuning (models.temporal): the BEV of frame t from frames <= t; false: single-frame baseline.
+    temporal: bool = True
+    history: int | None = None  # previous frames read with temporal (None: all T - 1 observed ones)
 
     def __post_init__(self) -> None:
         self.tasks = tuple(self.tasks)
+        if self.history is not None and self.history < 0:
+            raise ValueError(f"history must be >= 0 previous frames (or None for all), got {self.history}")
         unknown = set(self.tasks) - set(TASKS)
         if unknown or not self.tasks:
             raise ValueError(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
@@ -123,10 +132,14 @@ class DownstreamModel(nn.Module):
         heads: task -> head: "detection" ``DetectionHead`` (also used by tracking), "mapping" ``MappingHead``,
             "motion" ``MotionHead``, "occupancy" ``FutureOccupancyHead``, "planning" ``PlanningHead``.
         tasks: the tasks trained and predicted; grid: the BEV grid; loss: term weights.
+        history: previous frames each BEV reads (0: single-frame). With an encoder whose ``temporal`` is True
+            they are chained through its temporal self-attention; otherwise ``fusion`` (a ``TemporalFusion`` of
+            that history) fuses them, and is required.
     """
 
     def __init__(self, encoder: BEVEncoder, prompt: TaskPrompt | None, heads: Mapping[str, nn.Module],
-                 tasks: tuple[str, ...], grid: BEVGrid, loss: DownstreamLossConfig) -> None:
+                 tasks: tuple[str, ...], grid: BEVGrid, loss: DownstreamLossConfig, history: int = 0,
+                 fusion: TemporalFusion | None = None) -> None:
         super().__init__()
         missing = [t for t in tasks if ("detection" if t == "tracking" else t) not in heads]
         if missing:
@@ -137,15 +150,23 @@ class DownstreamModel(nn.Module):
         self.tasks = tuple(tasks)
         self.grid = grid
         self.loss_cfg = loss
+        self.history = history
+        self.chained = history > 0 and getattr(encoder, "temporal", False)
+        if history > 0 and not self.chained and (fusion is None or fusion.history != history):
+            raise ValueError(f"history={history} on an encoder without temporal self-attention needs a "
+                             f"TemporalFusion of that history")
+        self.fusion = fusion if history > 0 and not self.chained else None
 
     def _encode(self, batch: dict) -> torch.Tensor:
-        """BEV of the observed frames the tasks need: (B, T, C, Y, X) with tracking, else (B, 1, C, Y, X)."""
-        frames = slice(None) if "tracking" in self.tasks else slice(-1, None)
-        images = batch[keys.IMAGES][:, frames]
-        b, t = images.shape[:2]
-        bev = self.encoder(images.flatten(0, 1), batch[keys.INTRINSICS][:, frames].flatten(0, 1),
-                           batch[keys.CAM2EGO][:, frames].flatten(0, 1))
-        return bev.view(b, t, *bev.shape[1:])
+        """BEV of the observed frames the tasks need: (B, T, C, Y, X) with tracking, else (B, 1, C, Y, X); frame
+        t's from frames max(0, t - history) .. t (``models.temporal``)."""
+        tracking = "tracking" in self.tasks
+        if self.chained:
+            return encode_chained(self.encoder, batch, self.history, tracking)
+        if self.fusion is not None:
+            return encode_fused(self.encoder, self.fusion, batch, self.grid, tracking)
+        t = batch[keys.IMAGES].shape[1]
+        return encode_single(self.encoder, batch, list(range(t)) if tracking else [t - 1])
 
     def _prompts(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
         """task -> prompt map (C, Y, X) to add to the BEV (zeros without a prompt network)."""
@@ -305,7 +326,16 @@ def build_downstream(world_cfg: WorldModelConfig, cfg: DownstreamConfig) -> Down
     # The same arguments as the world model's prompt (models.build), so pre-trained prompt weights fit.
     prompt = (TaskPrompt(c, (grid.ny, grid.nx), world_cfg.decoder.channels, world_cfg.decoder.upsamples)
               if world_cfg.task_prompt else None)
-    model = DownstreamModel(build_encoder(world_cfg.encoder, grid), prompt, heads, cfg.tasks, grid, cfg.loss)
+    encoder = build_encoder(world_cfg.encoder, grid)
+    history = min(cfg.history if cfg.history is not None else world_cfg.observe_steps - 1,
+                  world_cfg.observe_steps - 1) if cfg.temporal else 0
+    chained = getattr(encoder, "temporal", False)
+    if chained and history < world_cfg.observe_steps - 1 and "tracking" in cfg.tasks:
+        raise ValueError(f"downstream.history={cfg.history} with tracking on an encoder with temporal self-attention: "
+                         "its recurrent BEV carries every earlier observed frame; leave history unset")
+    # The fusion module is downstream-only and starts as the identity on the current BEV (models.temporal).
+    fusion = TemporalFusion(c, history) if history > 0 and not chained else None
+    model = DownstreamModel(encoder, prompt, heads, cfg.tasks, grid, cfg.loss, history, fusion)
     if cfg.init != "scratch":
         load_pretrained(model, cfg.init)
     return model
