@@ -35,7 +35,9 @@ def test_load_pretrained_driveworld_checkpoint(debug_cfg, tmp_path, caplog):
     own, theirs = set(model.state_dict()), set(world.state_dict())
     transferable = {k for k in own if k.startswith(("encoder.", "prompt."))}
     assert set(report.loaded) == transferable == theirs & own
-    assert set(report.missing) == own - transferable and all(k.startswith("heads.") for k in report.missing)
+    # The heads and the temporal fusion module are downstream-only.
+    assert set(report.missing) == own - transferable
+    assert all(k.startswith(("heads.", "fusion.")) for k in report.missing)
     assert set(report.unexpected) == theirs - transferable
     assert any(k.startswith("mssm.") for k in report.unexpected)
     assert any(k.startswith("occupancy_head.") for k in report.unexpected)
