@@ -241,3 +241,15 @@ def test_config_fields_and_old_runs(debug_cfg, tmp_path):
     old = "\n".join(line for line in text.splitlines() if not line.strip().startswith(("temporal:", "history:")))
     assert load_config_text(old, tmp_path).downstream.temporal is False  # saved single-frame runs stay so
     assert build_downstream(debug_cfg, DownstreamConfig(temporal=False)).fusion is None
+
+
+def test_build_with_a_temporal_encoder_has_no_fusion_and_refuses_a_short_tracking_history(debug_cfg, monkeypatch):
+    from driveworld.models import downstream
+
+    world = _cfg(debug_cfg)
+    monkeypatch.setattr(downstream, "build_encoder", lambda cfg, grid: StandInTemporalEncoder(cfg.channels, grid))
+    model = build_downstream(world, DownstreamConfig(tasks=("detection", "planning")))
+    assert model.chained and model.fusion is None and model.history == world.observe_steps - 1
+    assert build_downstream(world, DownstreamConfig(tasks=("detection",), history=1)).history == 1
+    with pytest.raises(ValueError, match="history"):
+        build_downstream(world, DownstreamConfig(tasks=("detection", "tracking"), history=1))

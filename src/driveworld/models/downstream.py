@@ -184,7 +184,8 @@ class DownstreamModel(nn.Module):
         Targets: ``keys.BOXES`` / ``BOX_LABELS`` (detection: last observed frame; tracking: every observed
         frame), ``MAP`` (last observed frame), ``AGENT_FUTURE`` (+ mask) of the last observed frame's boxes,
         future vehicle instances from ``BOXES`` / ``BOX_IDS`` / ``EGO2GLOBAL``, ``EGO_FUTURE`` (+ mask),
-        ``COMMAND`` and, with ego status, ``ACTIONS``.
+        ``COMMAND`` and, with ego status, ``ACTIONS``. Inputs: ``IMAGES`` / ``INTRINSICS`` / ``CAM2EGO`` of the T
+        observed frames and, with a history, their ``EGO2GLOBAL`` (ego-motion alignment); nothing after frame T.
         """
         t = batch[keys.IMAGES].shape[1]
         bev = self._encode(batch)
