@@ -18,7 +18,9 @@ Gradients: as BEVDet4D (``prepare_bev_feat`` of the adjacent frames under no_gra
 previous frames are computed without gradients and only the current frame's encoder pass is trained. This keeps
 one frame's activations in memory and roughly one backward pass of compute per step whatever T is, which on CPU
 is the difference between a usable and an unusable step time; the fusion module still learns what to read from
-the (fixed-this-step) past. With tracking, every observed frame is a current frame for its own boxes, so all T
+the (fixed-this-step) past. They run in the encoder's own mode, as in BEVDet4D, so their normalisation is the
+current frame's (BEVFormer's eval-mode history is for its recurrent chain, where the history feeds attention).
+With tracking, every observed frame is a current frame for its own boxes, so all T
 frames run with gradients once, and each frame's previous-frame inputs are detached: the same gradients as
 without tracking.
 
