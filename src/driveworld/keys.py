@@ -12,6 +12,10 @@ IMAGES = "images"  # (T, N_cam, 3, H, W) float32, normalised with IMAGE_MEAN / I
 INTRINSICS = "intrinsics"  # (T, N_cam, 3, 3) float32, for the images as returned (after augmentation)
 CAM2EGO = "cam2ego"  # (T, N_cam, 4, 4) float32, OpenCV camera axes -> ego frame
 MAP = "map"  # (T, N_map, Y, X) uint8 BEV map rasters (MAP_LAYERS) in each frame's ego frame
+# A frozen encoder's BEV features of every observed frame, cached once per clip by the frozen-encoder probe
+# (``experiment.probe``); the downstream model reads them in place of encoding IMAGES, which is then an empty
+# (T, 0) placeholder that keeps the frame count.
+BEV = "bev"  # (T, C, Y, X) float32
 
 # --- all frames (T + L) ---
 EGO2GLOBAL = "ego2global"  # (T+L, 4, 4) float64

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from driveworld.cli import main
@@ -229,3 +230,33 @@ def test_temporal_compares_single_frame_and_temporal_fine_tuning_without_a_pretr
         assert cfg["downstream"]["temporal"] is temporal and cfg["downstream"]["init"] == "scratch"
     md = (out / "temporal.md").read_text()
     assert "| Temporal (T observed frames) |" in md and "mAVE↓" in md and "Pre-training runs" not in md
+
+
+def test_probe_trains_heads_on_each_rows_frozen_cached_encoder(smoke_out, capsys):
+    from safetensors.torch import load_file
+
+    from driveworld.train.checkpoint import find_latest
+
+    assert main(["--threads", "1", "experiment", "probe", "--budget", "smoke", "--seeds", "2", "--out",
+                 str(smoke_out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("[experiment] caching the frozen") == 3 and "pre-training" not in printed  # reused
+    result = json.loads((smoke_out / "probe.json").read_text())
+    assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld"]
+    pre = result["rows"][2]["pretrain"]["run"]
+    pre_weights = load_file(find_latest(Path(pre) / "checkpoints"))
+    for row in result["rows"]:
+        assert [f["seed"] for f in row["finetune"]] == [0, 1]
+        for f in row["finetune"]:
+            assert "/probe/" in f["run"] and f["step"] == SMOKE.probe_steps and {"mAP", "minADE", "L2_avg"} <= set(f)
+    runs = [Path(f["run"]) for f in result["rows"][2]["finetune"]]
+    probes = [load_file(find_latest(r / "checkpoints")) for r in runs]
+    for probe in probes:  # the frozen encoder is the pre-trained one, in every seed
+        for k in ("encoder.backbone.conv1.weight", "encoder.view_transform.depth_net.weight", "prompt.generator.seed"):
+            if k in pre_weights:
+                torch.testing.assert_close(probe[k], pre_weights[k])
+        assert sum(k.startswith("encoder.") for k in probe) > 0
+    heads = [k for k in probes[0] if k.startswith("heads.detection.")]
+    assert any(not torch.equal(probes[0][k], probes[1][k]) for k in heads)  # seeds differ in the heads
+    md = (smoke_out / "probe.md").read_text()
+    assert "| Random frozen encoder |" in md and "driveworld experiment probe --budget smoke --seeds 2" in md

@@ -1,8 +1,9 @@
-"""``driveworld experiment {main,ablation,scale,temporal}``: the paper's relative claims, on the embedded world.
+"""``driveworld experiment {main,ablation,scale,probe,temporal}``: the paper's relative claims, on the embedded world.
 
     driveworld experiment main --budget cpu --seeds 3 --out runs/exp        # Tabs. 3-8: scratch / 3D occ / DriveWorld
     driveworld experiment ablation --budget cpu --seeds 3 --out runs/exp    # Tab. 1
     driveworld experiment scale --budget cpu --seeds 3 --out runs/exp       # Tab. 2
+    driveworld experiment probe --budget cpu --seeds 3 --out runs/exp       # main's rows, encoders frozen
     driveworld experiment temporal --budget cpu --seeds 3 --out runs/exp    # temporal vs single-frame fine-tuning
     driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
 
@@ -29,7 +30,7 @@ from driveworld.experiment.runner import ExperimentInterrupted, run_experiment
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     try:
-        budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps)
+        budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps, args.probe_steps)
         result = run_experiment(args.name, budget, list(range(args.seeds)), args.out, report_only=args.report_only)
     except (ConfigError, DataError, FileExistsError) as err:
         print(f"driveworld experiment: error: {err}", file=sys.stderr)
@@ -41,6 +42,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                           "--out", str(args.out),
                           *(["--pretrain-steps", str(args.pretrain_steps)] if args.pretrain_steps else []),
                           *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else []),
+                          *(["--probe-steps", str(args.probe_steps)] if args.probe_steps else []),
                           *(["--report-only"] if args.report_only else [])])
     paths = write_report(result, Path(args.out), command)
     print(f"[experiment] {args.name}: tables {paths['md']}, results {paths['json']}, plot {paths['png']}")
@@ -57,6 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/experiment")
     p.add_argument("--pretrain-steps", type=int, default=None, help="override the budget's pre-training steps")
     p.add_argument("--finetune-steps", type=int, default=None, help="override the budget's fine-tuning steps")
+    p.add_argument("--probe-steps", type=int, default=None, help="override the budget's probe steps (probe)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the tables from the runs finished so far (counts seeds per cell)")
     p.set_defaults(func=cmd_experiment)

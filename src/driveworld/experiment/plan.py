@@ -3,9 +3,10 @@
 The paper's claims are relative (Sec. 4): 4D pre-training helps more than none and more than single-frame 3D
 occupancy pre-training (Tabs. 3-8, "+ OccNet" vs "+ DriveWorld"); the ablation of Tab. 1 (RSSM, then MSSM with
 SSP, + DMB, + MLN, + Task Prompt); and the data scales of Tab. 2 (pre-training 0 / 50 / 100 %, fine-tuning
-75 / 100 %). ``temporal`` is ours: temporal fine-tuning against the single-frame baseline. Every row is a
-pre-training (or none) followed by the same fine-tuning recipe -- steps, data, seeds, evaluation -- so rows differ
-only in the initialisation of the encoder and the Task Prompt network (``temporal``: in the fine-tuning model).
+75 / 100 %). ``probe`` compares main's initialisations with their encoders frozen; ``temporal`` is ours:
+temporal fine-tuning against the single-frame baseline. Every row is a pre-training (or none) followed by the same
+fine-tuning recipe -- steps, data, seeds, evaluation -- so rows differ only in the initialisation of the encoder and
+the Task Prompt network (``temporal``: in the fine-tuning model).
 
 Data, as the paper (pre-training on OpenScene's 120 h, fine-tuning on nuScenes' labelled train split): two
 worlds from different seeds, hence different towns. The *pre-training world* (its "train" split) is used only to
@@ -37,16 +38,19 @@ class Budget:
     # drive_horizon_s (``driveworld drive``, non-reactive); 0 drives none
     drive_scenes: int = 0
     drive_horizon_s: float = 8.0
+    # `probe`: optimiser steps of the task heads on a frozen encoder's cached features (``experiment.probe``)
+    probe_steps: int = 0
 
 
 BUDGETS: dict[str, Budget] = {
     # CI: checks the machinery only (a few minutes on 2 cores).
     "smoke": Budget("debug", "tiny", pretrain_scenes=2, finetune_scenes=3, pretrain_steps=3, finetune_steps=3,
-                    eval_clips=2, keyframes=8, extra=("train.log_every=1",), drive_scenes=1, drive_horizon_s=1.0),
+                    eval_clips=2, keyframes=8, extra=("train.log_every=1",), drive_scenes=1, drive_horizon_s=1.0,
+                    probe_steps=4),
     # 2 cores: the `cpu` model preset (0.7-1.5 s a step alone, 2-4 s beside other jobs), worlds of 12 + 8 `small`
     # scenes (20 keyframes each); main = 2 pre-trainings + 12 fine-tunings.
     "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=100,
-                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0),
+                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=1000),
 }
 
 WORLD_SEEDS = {"pretrain": 101, "finetune": 202}  # different seeds: different towns, traffic and routes
@@ -115,6 +119,13 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("driveworld_ft75", "100 / 75", FULL, finetune_fraction=0.75),
         Row("driveworld", "100 / 100", FULL),
     ),
+    # The frozen-encoder probe (``experiment.probe``): the task heads trained on each initialisation's frozen,
+    # cached BEV features, where fine-tuning at our budget cannot separate the initialisations.
+    "probe": (
+        Row("scratch", "Random frozen encoder", None),
+        Row("occ_single_frame", "3D occupancy (single frame)", OCC),
+        Row("driveworld", "DriveWorld", FULL, flags=(False, True, True, True, True)),
+    ),
     # Temporal fine-tuning (BEVDet4D-style fusion of the previous observed frames' BEV with LSS; BEVFormer's temporal
     # self-attention with its encoder) against the single-frame baseline, from scratch: what the T observed frames
     # buy box velocities (mAVE), motion forecasting and planning. No pre-training run, so no pre-training world.
@@ -127,20 +138,26 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
 }
 
 
-def resolve_budget(name: str, pretrain_steps: int | None = None, finetune_steps: int | None = None) -> Budget:
+def resolve_budget(name: str, pretrain_steps: int | None = None, finetune_steps: int | None = None,
+                   probe_steps: int | None = None) -> Budget:
     """The named budget with optional step overrides (a stated smaller budget for a long table)."""
     if name not in BUDGETS:
         raise ConfigError(f"unknown budget {name!r}; choose from {sorted(BUDGETS)}")
     b = BUDGETS[name]
-    for label, value in (("--pretrain-steps", pretrain_steps), ("--finetune-steps", finetune_steps)):
+    steps = {"pretrain_steps": pretrain_steps, "finetune_steps": finetune_steps, "probe_steps": probe_steps}
+    for key, value in steps.items():
         if value is not None and value < 1:
-            raise ConfigError(f"{label} must be >= 1, got {value}")
-    return Budget(**{**b.__dict__, "pretrain_steps": pretrain_steps or b.pretrain_steps,
-                     "finetune_steps": finetune_steps or b.finetune_steps})
+            raise ConfigError(f"--{key.replace('_', '-')} must be >= 1, got {value}")
+    return Budget(**{**b.__dict__, **{k: v for k, v in steps.items() if v}})
 
 
 def pretrain_dir_name(p: Pretraining, budget: Budget) -> str:
     return f"{p.name}_p{budget.pretrain_steps}"
+
+
+def probe_dir_name(row: Row, budget: Budget, seed: int) -> str:
+    pre = "scratch" if row.pretraining is None else pretrain_dir_name(row.pretraining, budget)
+    return f"{pre}_h{budget.probe_steps}_s{seed}"
 
 
 def finetune_dir_name(row: Row, budget: Budget, seed: int) -> str:

@@ -5,6 +5,8 @@
 * ablation: paper Tab. 1 (check marks for RSSM / SSP / DMB / MLN / Task Prompt; detection mAP, NDS; tracking
   AMOTA, AMOTP; mapping IoU-lane, IoU-road = our "lanes" and "drivable" layers).
 * scale: paper Tab. 2 (pre-training %, fine-tuning %; detection and tracking) plus mapping and planning.
+* probe: the frozen-encoder probe (``experiment.probe``): main's summary table, then per task family whether
+  pre-training beats the random encoder, and DriveWorld single-frame occupancy, by more than 2 std (``verdicts``).
 * temporal: single-frame against temporal fine-tuning, on what the earlier frames can inform: box velocity (mAVE),
   detection, tracking, motion forecasting and planning.
 Every table also lists each pre-training run's occupancy scores (mIoU / IoU now and at the last imagined step).
@@ -227,6 +229,52 @@ def machines_text(result: dict) -> str:
     return "Pre-training wall times were measured as follows:\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
+# A headline metric per task family, the verdicts of ``verdicts`` compare rows on.
+FAMILIES = (("detection", "mAP"), ("detection", "NDS"), ("tracking", "AMOTA"), ("mapping", "IoU_drivable"),
+            ("motion forecasting", "minADE"), ("occupancy prediction", "IoU_n"), ("occupancy prediction", "VPQ_n"),
+            ("planning", "L2_avg"))
+_HIGHER = {key: higher for key, _, higher, _ in SUMMARY}
+
+
+def separated(better: Sequence[float], worse: Sequence[float], higher: bool) -> tuple[bool, float, float]:
+    """Whether ``better``'s mean beats ``worse``'s (in the metric's direction) by more than 2 std, the larger of the
+    two rows' sample std: (verdict, the difference in the good direction, 2 std). Fewer than 2 values a row:
+    never separated."""
+    (m1, s1), (m2, s2) = mean_std(better), mean_std(worse)
+    if len(better) < 2 or len(worse) < 2:
+        return False, math.nan, math.nan
+    gain = (m1 - m2) if higher else (m2 - m1)
+    bar = 2 * max(s1, s2)
+    return gain > bar, gain, bar
+
+
+def verdicts(result: dict) -> str:
+    """Per task family: does the best pre-trained row beat the random / scratch row, and DriveWorld the single-frame
+    occupancy row, by more than 2 std? One line per metric with learning in some row (a metric at 0 in every seed of
+    every row says nothing)."""
+    rows = {r["name"]: r for r in result["rows"]}
+    scratch, occ, dw = rows.get("scratch"), rows.get("occ_single_frame"), rows.get("driveworld")
+    lines = []
+    for family, key in FAMILIES:
+        values = {n: seed_values(r, key) for n, r in rows.items()}
+        if not any(v and any(x != 0 for x in v) for v in values.values()):
+            continue
+        higher, parts = _HIGHER.get(key, True), []
+        for a, b, label in ((dw, scratch, "DriveWorld vs scratch"), (occ, scratch, "single-frame occupancy vs scratch"),
+                            (dw, occ, "DriveWorld vs single-frame occupancy")):
+            if a is None or b is None:
+                continue
+            ok, gain, bar = separated(values[a["name"]], values[b["name"]], higher)
+            word = "yes" if ok else "no"
+            parts.append(f"{label}: {word} ({_f3(gain)} against 2 std = {_f3(bar)})" if not math.isnan(gain)
+                         else f"{label}: too few seeds")
+        lines.append(f"- {family}, {_HEADER.get(key, key)}: " + "; ".join(parts))
+    if not lines:
+        return ""
+    return ("Does a row beat another by more than 2 std (the larger row std; gain in the metric's good direction)?\n\n"
+            + "\n".join(lines))
+
+
 def temporal_table(result: dict) -> str:
     header = ["Fine-tuning", *(_HEADER[k] for k in TEMPORAL)]
     return _table(header, [[r["label"], *(row_cell(r, k) for k in TEMPORAL)] for r in result["rows"]])
@@ -241,8 +289,10 @@ def markdown(result: dict, command: str) -> str:
             f"the kept scenes of a fraction < 1):\n\n{sizes_text(result)}\n")
     where = machines_text(result)
     head += f"\n{where}" if where else ""
-    body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result),
+    body = {"main": lambda: summary_table(result) + "\n\n" + task_tables(result)
+            + ("\n\n" + verdicts(result) if verdicts(result) else ""),
             "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result),
+            "probe": lambda: summary_table(result) + ("\n\n" + verdicts(result) if verdicts(result) else ""),
             "temporal": lambda: temporal_table(result)}[name]()
     pre = pretrain_table(result)
     if pre:

@@ -5,6 +5,7 @@ and every run they have in common, and a second invocation only runs what is mis
 
     worlds/{pretrain,finetune}/     nuScenes-format roots + index.npz + world.json (written last: complete)
     pretrain/<variant>_p<steps>/    a `driveworld pretrain` run directory (+ cost.json: wall time)
+    probe/<init>_h<steps>_s<seed>/  a frozen-encoder probe run (``experiment.probe``), laid out as a fine-tuning run
     finetune/<init>_f<steps>_fr<fraction>_s<seed>/   a `driveworld finetune` run directory (eval.json)
     <experiment>.json / .md / .png  the report (``report.write_report``)
 
@@ -35,6 +36,7 @@ from driveworld.experiment.plan import (
     Row,
     finetune_dir_name,
     pretrain_dir_name,
+    probe_dir_name,
 )
 from driveworld.train.checkpoint import atomic_write_json, find_latest
 from driveworld.train.compat import resolve_run
@@ -206,6 +208,31 @@ def ensure_finetune(row: Row, budget: Budget, index: Path, init: Path | None, se
     return run
 
 
+def ensure_probes(row: Row, budget: Budget, index: Path, init: Path | None, seeds: Sequence[int], out: Path,
+                  say: Say = _say, train: bool = True) -> list[Path]:
+    """The probe run directories of ``row`` (``experiment.probe``), one per seed, trained (or resumed) unless
+    complete. The row's feature cache is built once, on the first seed that still has to train."""
+    from driveworld.experiment.probe import build_cache, run_probe
+
+    runs = [out / "probe" / probe_dir_name(row, budget, s) for s in seeds]
+    if not train:
+        return runs
+    cache = None
+    for seed, run in zip(seeds, runs, strict=True):
+        cfg = resolve_run(apply_overrides(finetune_config(row, budget, index, "scratch" if init is None else str(init),
+                                                          seed), [f"train.steps={budget.probe_steps}"]))
+        with run_lock(run, say):
+            resume = _prepare_run_dir(run, cfg)
+            if resume is None:
+                continue
+            if cache is None:
+                say(f"[experiment] caching the frozen {row.name} encoder's features")
+                cache = build_cache(cfg, init)
+            say(f"[experiment] probing {run.name} ({budget.probe_steps} steps{', resumed' if resume else ''})")
+            _timed(run, lambda: run_probe(cfg, run, cache, resume=resume))  # noqa: B023 (called at once)
+    return runs
+
+
 def ensure_drive(run: Path, world: Path, budget: Budget, seed: int, say: Say = _say, train: bool = True) -> dict:
     """The closed-loop scores (``drive.metrics.aggregate``) of a finished fine-tuning run's planner driving the first
     ``budget.drive_scenes`` val scenes of the fine-tuning world ``world`` (``driveworld drive``, non-reactive), kept in
@@ -273,7 +300,10 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
     results = []
     for row in rows:
         init = None if row.pretraining is None else pre_runs[row.pretraining.name]
-        runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say, train) for seed in seeds]
+        if name == "probe":
+            runs = ensure_probes(row, budget, ft_index, init, seeds, out, say, train)
+        else:
+            runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say, train) for seed in seeds]
         scores = [_read(r / "eval.json") for r in runs]
         if name == "main":  # the planning rows also drive in closed loop, as closed_<metric> keys
             for s, r, score in zip(seeds, runs, scores, strict=True):

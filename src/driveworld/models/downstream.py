@@ -162,6 +162,8 @@ class DownstreamModel(nn.Module):
         t's from frames max(0, t - history) .. t (``models.temporal``)."""
         tracking = "tracking" in self.tasks
         if self.chained:
+            if keys.BEV in batch:  # a frozen encoder's chained BEVs of every frame (the probe's cache)
+                return batch[keys.BEV] if tracking else batch[keys.BEV][:, -1:]
             return encode_chained(self.encoder, batch, self.history, tracking)
         if self.fusion is not None:
             return encode_fused(self.encoder, self.fusion, batch, self.grid, tracking)

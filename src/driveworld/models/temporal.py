@@ -91,7 +91,10 @@ def _frames(batch: dict, frames: list[int]) -> tuple[torch.Tensor, torch.Tensor,
 
 
 def encode_single(encoder: nn.Module, batch: dict, frames: list[int]) -> torch.Tensor:
-    """Each of ``frames`` encoded on its own: (B, len(frames), C, Y, X)."""
+    """Each of ``frames`` encoded on its own: (B, len(frames), C, Y, X); a frozen encoder's cached BEVs
+    (``keys.BEV``, the probe's) where the batch has them."""
+    if keys.BEV in batch:
+        return batch[keys.BEV][:, frames]
     b = batch[keys.IMAGES].shape[0]
     bev = encoder(*_frames(batch, frames))
     return bev.view(b, len(frames), *bev.shape[1:])
