@@ -240,7 +240,7 @@ def test_probe_trains_heads_on_each_rows_frozen_cached_encoder(smoke_out, capsys
     assert main(["--threads", "1", "experiment", "probe", "--budget", "smoke", "--seeds", "2", "--out",
                  str(smoke_out)]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("[experiment] caching the frozen") == 3 and "pre-training" not in printed  # reused
+    assert printed.count("[experiment] caching the frozen") == 3 and "[experiment] pre-training" not in printed
     result = json.loads((smoke_out / "probe.json").read_text())
     assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld"]
     pre = result["rows"][2]["pretrain"]["run"]
@@ -260,3 +260,4 @@ def test_probe_trains_heads_on_each_rows_frozen_cached_encoder(smoke_out, capsys
     assert any(not torch.equal(probes[0][k], probes[1][k]) for k in heads)  # seeds differ in the heads
     md = (smoke_out / "probe.md").read_text()
     assert "| Random frozen encoder |" in md and "driveworld experiment probe --budget smoke --seeds 2" in md
+    assert f"{SMOKE.probe_steps} probe steps" in md

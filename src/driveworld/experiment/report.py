@@ -283,8 +283,9 @@ def temporal_table(result: dict) -> str:
 def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
+    heads = f"{b['probe_steps']} probe steps" if name == "probe" else f"{b['finetune_steps']} fine-tuning steps"
     head = (f"# Experiment `{name}`, budget: `{b['model_preset']}` model preset, {b['pretrain_steps']} "
-            f"pre-training and {b['finetune_steps']} fine-tuning steps, fine-tuning seeds {seeds}\n\n"
+            f"pre-training and {heads}, fine-tuning seeds {seeds}\n\n"
             f"```bash\n{command}\n```\n\nData (pre-training runs use seed 0; each fine-tuning seed also picks "
             f"the kept scenes of a fraction < 1):\n\n{sizes_text(result)}\n")
     where = machines_text(result)
