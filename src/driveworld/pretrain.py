@@ -288,6 +288,8 @@ def export_encoder(ckpt: str | Path, out: str | Path, fmt: str = "safetensors", 
         or .safetensors by suffix), ``fc`` from a fresh init; refused for DCN, caffe-style or narrow backbones.
     mmdet: the backbone as an mmdet3d checkpoint (.pth): ``{"state_dict": {"img_backbone.*"}, "meta"}``, what
         BEVFormer / UniAD read with ``load_from``; ``meta["config"]`` is the matching ``img_backbone`` config.
+        A BEVFormer encoder (``view_transform=bevformer``) is written as well, under BEVFormer's
+        ``pts_bbox_head.*`` names (``weights.bevformer_mmdet_state``).
     Every format is accepted by ``finetune --init`` (the latter two transfer the backbone only).
     overwrite: allow ``out`` (or its sidecar) to name an input (the checkpoint's files, its run's config.yaml,
     ...); refused with a ConfigError otherwise, before anything is written.
@@ -334,6 +336,11 @@ def export_encoder(ckpt: str | Path, out: str | Path, fmt: str = "safetensors", 
                         else weights_io.torch_bytes(state))
             else:
                 state, note = weights_io.mmdet_checkpoint(backbone, style, provenance)
+                view = {k.removeprefix("view_transform."): v for k, v in exported.items()
+                        if k.startswith("view_transform.")}
+                if "bev_embedding.weight" in view:  # the BEVFormer encoder: under BEVFormer's names too
+                    state["state_dict"].update(weights_io.bevformer_mmdet_state(view))
+                    note += "; the BEVFormer encoder under BEVFormer's pts_bbox_head.* names"
                 data = weights_io.torch_bytes(state)
         except ValueError as err:
             raise CheckpointError(f"{src}: {err}") from None

@@ -3,11 +3,9 @@ import math
 import pytest
 import torch
 
-import driveworld.models.view_transform as vt
 from driveworld.models.view_transform import (
     BEVGrid,
     LiftSplatShoot,
-    SpatialCrossAttention,
     bev_pool,
     frustum_points,
     pool_geometry,
@@ -92,11 +90,11 @@ def test_view_transforms_output_bev_and_pass_gradients():
     k = scale_intrinsics(intrinsics, 8).expand(3, 2, 3, 3)
     e = cam2ego.expand(3, 2, 4, 4)
     feats = torch.randn(3, 2, 16, 4, 11, requires_grad=True)
-    for view in (LiftSplatShoot(16, 16, GRID, (1.0, 41.0, 5.0)), SpatialCrossAttention(16, GRID, 4, 2)):
-        bev = view(feats, k, e)
-        assert bev.shape == (3, 16, GRID.ny, GRID.nx)
-        bev.square().mean().backward()
-        assert all(p.grad is not None for p in view.parameters())
+    view = LiftSplatShoot(16, 16, GRID, (1.0, 41.0, 5.0))
+    bev = view(feats, k, e)
+    assert bev.shape == (3, 16, GRID.ny, GRID.nx)
+    bev.square().mean().backward()
+    assert all(p.grad is not None for p in view.parameters())
     assert feats.grad.abs().sum() > 0
 
 
@@ -223,100 +221,6 @@ def test_lss_checkpointing_gives_the_same_outputs_and_gradients():
         results.append((bev, *_weighted_grads(bev, feats, *lss.parameters())))
     for got, want in zip(*results, strict=True):
         torch.testing.assert_close(got, want)
-
-
-# ----------------------------------------------------------------- BEVFormer sampling per camera (issue #9)
-def _sca_inputs(b=2, n=3, c=8, seed=0):
-    torch.manual_seed(seed)
-    sca = SpatialCrossAttention(c, BEVGrid(nx=6, ny=5), num_heights=2, num_points=3, num_layers=2)
-    for layer in sca.layers:  # non-trivial offsets and attention, so the sampled points differ per query
-        torch.nn.init.normal_(layer.offsets.weight, std=0.5)
-        torch.nn.init.normal_(layer.weights.weight, std=0.5)
-    intrinsics, cam2ego = camera_rig(n, 32, 88)
-    k = scale_intrinsics(intrinsics, 8).expand(b, n, 3, 3).clone()
-    k[-1, :, 0, 0] *= 1.2  # a different rig per batch row, so chunks that span rows would show a mix-up
-    e = cam2ego.expand(b, n, 4, 4)
-    feats = torch.randn(b, n, c, 4, 11, requires_grad=True)
-    return sca, feats, k, e
-
-
-@pytest.mark.parametrize("chunk", [1, 2, 4, 6])
-def test_chunked_sca_equals_the_whole_path_with_gradients(chunk):
-    sca, feats, k, e = _sca_inputs()
-    whole = sca(feats, k, e)
-    sca.chunk_cameras = chunk  # 4 does not divide B * N = 6 and its chunks span batch rows
-    chunked = sca(feats, k, e)
-    torch.testing.assert_close(chunked, whole)
-    params = [feats, *sca.parameters()]
-    for got, want in zip(_weighted_grads(chunked, *params), _weighted_grads(whole, *params), strict=True):
-        torch.testing.assert_close(got, want)
-    with torch.no_grad():
-        torch.testing.assert_close(sca(feats, k, e), whole.detach())
-
-
-def _count_sampled_maps(monkeypatch) -> list[int]:
-    """A list that gets the number of camera maps of each ``_sample_and_weigh`` call."""
-    calls: list[int] = []
-    original = vt._sample_and_weigh
-
-    def counting(maps, *args):
-        calls.append(maps.shape[0])
-        return original(maps, *args)
-
-    monkeypatch.setattr(vt, "_sample_and_weigh", counting)
-    return calls
-
-
-def test_sca_checkpointing_samples_per_camera_only_while_training(monkeypatch):
-    sca, feats, k, e = _sca_inputs(b=1)
-    whole = sca(feats, k, e)
-    calls = _count_sampled_maps(monkeypatch)
-    checkpointed = sca(feats, k, e, checkpointing=True)
-    assert calls == [1] * 6  # 2 layers x 3 maps, one at a time
-    checkpointed.sum().backward()
-    assert calls == [1] * 12  # each chunk recomputed in backward
-    torch.testing.assert_close(checkpointed, whole)
-    calls.clear()
-    sca.eval()
-    sca(feats, k, e, checkpointing=True)
-    assert calls == [vt.EVAL_CHUNK_CAMERAS] * 6  # eval: chunked, each chunk once (no backward to recompute for)
-
-
-def test_eval_samples_by_camera_and_equals_the_whole_path(monkeypatch):
-    """Eval mode and no_grad sample EVAL_CHUNK_CAMERAS maps at a time (the all-camera samples are the largest
-    tensor at the paper size); the result is the whole path's to within float rounding. Debug-preset sizes."""
-    from driveworld.models.build import preset
-
-    cfg = preset("debug")
-    b, n, c = 2, cfg.num_cameras, cfg.encoder.channels
-    torch.manual_seed(0)
-    sca = SpatialCrossAttention(c, cfg.grid, cfg.encoder.sca_heights, cfg.encoder.sca_points, num_layers=2)
-    for layer in sca.layers:
-        torch.nn.init.normal_(layer.offsets.weight, std=0.5)
-        torch.nn.init.normal_(layer.weights.weight, std=0.5)
-    h, w = (s // cfg.encoder.stride for s in cfg.image_size)
-    intrinsics, cam2ego = camera_rig(n, *cfg.image_size)
-    k = scale_intrinsics(intrinsics, cfg.encoder.stride).expand(b, n, 3, 3)
-    e = cam2ego.expand(b, n, 4, 4)
-    feats = torch.randn(b, n, c, h, w)
-    calls = _count_sampled_maps(monkeypatch)
-    whole = sca.train()(feats.requires_grad_(), k, e).detach()  # training with gradients: the whole path
-    assert calls == [b * n] * 2
-    calls.clear()
-    with torch.no_grad():
-        chunked = sca.eval()(feats, k, e)
-    assert calls == [vt.EVAL_CHUNK_CAMERAS] * (2 * b * n // vt.EVAL_CHUNK_CAMERAS)
-    torch.testing.assert_close(chunked, whole, atol=1e-5, rtol=1e-5)
-    calls.clear()
-    sca.chunk_cameras = n  # an explicit chunk holds in eval too
-    with torch.no_grad():
-        torch.testing.assert_close(sca(feats, k, e), whole, atol=1e-5, rtol=1e-5)
-    assert calls == [n] * (2 * b)
-
-
-def test_sca_rejects_a_negative_chunk():
-    with pytest.raises(ValueError, match="chunk_cameras"):
-        SpatialCrossAttention(8, GRID, chunk_cameras=-1)
 
 
 def test_encoder_checkpoints_its_view_transform_with_the_backbone_blocks():

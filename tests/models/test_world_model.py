@@ -5,9 +5,9 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from driveworld import keys
+from driveworld.models.bevformer import BEVFormerEncoder
 from driveworld.models.build import build_encoder, build_occ_pretrain_model, build_world_model, preset
 from driveworld.models.ssp import SSPConfig
-from driveworld.models.view_transform import SpatialCrossAttention
 
 FRAME_KEYS = (keys.IMAGES, keys.INTRINSICS, keys.CAM2EGO, keys.ACTIONS, keys.TIMESTAMPS)
 
@@ -181,13 +181,16 @@ def test_objectives_and_ablation_rows_share_the_initial_weights_of_shared_module
 
 
 def test_bevformer_view_transform_trains(debug_cfg, synthetic_batch):
-    encoder = dataclasses.replace(debug_cfg.encoder, view_transform="bevformer")
+    encoder = dataclasses.replace(debug_cfg.encoder, view_transform="bevformer", feature_levels=2, bevformer_layers=2,
+                                  num_cams=debug_cfg.num_cameras)
     cfg = dataclasses.replace(debug_cfg, encoder=encoder)
     model = _model(cfg)
-    assert isinstance(model.encoder.view_transform, SpatialCrossAttention)
-    loss, _ = model(synthetic_batch(cfg))
+    assert isinstance(model.encoder.view_transform, BEVFormerEncoder) and model.encoder.temporal
+    loss, _ = model(synthetic_batch(cfg))  # pre-training: every frame without a previous BEV
     loss.backward()
-    assert model.encoder.view_transform.queries.weight.grad.any()
+    assert model.encoder.view_transform.bev_embedding.weight.grad.any()
+    with pytest.raises(ValueError, match="num_cams"):
+        dataclasses.replace(debug_cfg, encoder=dataclasses.replace(encoder, num_cams=6))
 
 
 def test_presets():
@@ -198,5 +201,8 @@ def test_presets():
     assert (paper.encoder.depth, paper.encoder.dcn, paper.occ_size) == (101, True, (200, 200, 16))
     encoder = build_encoder(paper.encoder, paper.grid)
     assert sum(1 for n in encoder.state_dict() if n.endswith("conv2.conv_offset.weight")) == 23 + 3
+    view = encoder.view_transform  # BEVFormer base: 6 layers, 4 FPN levels at strides 8-64
+    assert isinstance(view, BEVFormerEncoder) and len(view.encoder["layers"]) == 6
+    assert view.level_embeds.shape == (4, 256) and encoder.stride == 8 and encoder.neck.num_outs == 4
     with pytest.raises(KeyError):
         preset("huge")

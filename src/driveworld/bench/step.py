@@ -100,7 +100,7 @@ def autocast(device: torch.device, dtype: str) -> contextlib.AbstractContextMana
 def enable_checkpointing(model: DriveWorld) -> list[str]:
     """What ``train.activation_checkpointing`` does to a model: every backbone residual block recomputed in
     backward (``train.loop.checkpoint_backbone_blocks``), which the encoder follows by checkpointing its view
-    transform (LSS: depth net and pooling; BEVFormer: each camera map sampled on its own, ``_SCALayer``'s
+    transform (LSS: depth net and pooling; BEVFormer: each camera map sampled on its own, ``models.bevformer``'s
     ``chunk``). Returns the names of what is checkpointed."""
     blocks = checkpoint_backbone_blocks(model)
     names = [name for name, m in model.encoder.backbone.named_modules() if isinstance(m, BasicBlock | Bottleneck)]
@@ -277,8 +277,10 @@ def eval_pass(step: Step, repeats: int = 1, warmup: int = 1) -> dict[str, object
     """What ``pretrain.OccupancyEvaluator`` runs per batch -- ``predict`` and the loss on its outputs, eval mode,
     no_grad, the step's precision -- timed, with its peak memory (GB, as ``time_step``'s: on CUDA every tensor
     allocated, the weights and AdamW moments of the training process included; ``held_gb`` says how much of it
-    that is). The view transform samples ``sca_chunk_cameras`` maps at a time there (0: ``EVAL_CHUNK_CAMERAS``)."""
-    from driveworld.models.view_transform import EVAL_CHUNK_CAMERAS, SpatialCrossAttention
+    that is). The BEVFormer encoder samples ``bevformer_chunk_cameras`` maps at a time there (0:
+    ``EVAL_CHUNK_CAMERAS``)."""
+    from driveworld.models.bevformer import BEVFormerEncoder
+    from driveworld.models.view_transform import EVAL_CHUNK_CAMERAS
 
     model = step.model
     step.optimizer.zero_grad(set_to_none=True)  # as after a training step's update: no gradient is held
@@ -300,7 +302,7 @@ def eval_pass(step: Step, repeats: int = 1, warmup: int = 1) -> dict[str, object
     finally:
         model.train()
     view = model.encoder.view_transform
-    chunk = (view.chunk_cameras or EVAL_CHUNK_CAMERAS) if isinstance(view, SpatialCrossAttention) else None
+    chunk = (view.chunk_cameras or EVAL_CHUNK_CAMERAS) if isinstance(view, BEVFormerEncoder) else None
     return {"step_s": median(times), "step_s_all": times, "peak_mem_gb": peak, "held_gb": held,
             "sca_chunk_cameras": chunk}
 

@@ -24,6 +24,7 @@ from torch import nn
 from driveworld.classes import NUM_OCC_CLASSES
 from driveworld.models.backbone import ResNetBackbone, load_backbone_weights
 from driveworld.models.bev_net import BEVResNet
+from driveworld.models.bevformer import BEVFormerEncoder
 from driveworld.models.decoders import AdaINBEVGenerator, OccupancyHead, PolicyHead
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.losses import LossConfig
@@ -33,7 +34,7 @@ from driveworld.models.neck import FPNNeck
 from driveworld.models.occ_pretrain import OccupancyPretrainModel
 from driveworld.models.prompt import TaskPrompt
 from driveworld.models.ssp import SSPConfig, StaticScenePropagation
-from driveworld.models.view_transform import BEVGrid, LiftSplatShoot, SpatialCrossAttention
+from driveworld.models.view_transform import BEVGrid, LiftSplatShoot
 from driveworld.models.world_model import DriveWorld
 
 M = TypeVar("M", bound=nn.Module)
@@ -47,6 +48,9 @@ class EncoderConfig:
     mmdet / mmdet3d checkpoint such as BEVFormer's ``r101_dcn_fcos3d_pretrain.pth`` (``models.weights``).
     ``style`` / ``frozen_stages``: mmdet's ResNet options (``models.backbone.ResNetBackbone``); the paper preset
     uses BEVFormer's caffe style and ``frozen_stages=1``, which is why it needs ``weights`` to train.
+    ``bevformer_*``: the BEVFormer encoder (``models.bevformer``), defaults BEVFormer base's: 6 layers of 8 heads,
+    4 reference heights per pillar, 8 cross-attention points per head and level (over ``feature_levels`` FPN
+    levels from ``stride`` on), 4 temporal points, ``num_cams`` camera embeddings (= the model's num_cameras).
     """
 
     depth: int = 18
@@ -56,13 +60,17 @@ class EncoderConfig:
     style: Literal["pytorch", "caffe"] = "pytorch"  # stride on the 3x3 / 1x1 conv, and the input normalisation
     frozen_stages: int = -1  # -1 none, 0 the stem, k the stem and stages 1..k
     channels: int = 64  # C of the neck output and of the BEV features
-    stride: int = 16  # neck output stride
+    stride: int = 16  # neck output stride (of the first level)
+    feature_levels: int = 1  # neck outputs at stride, 2 stride, ...: LSS reads 1, BEVFormer 4 (strides 8-64)
     view_transform: Literal["lss", "bevformer"] = "lss"
     depth_bins: tuple[float, float, float] = (1.0, 45.0, 1.0)  # LSS (start, stop, step) metres
-    sca_heights: int = 4  # BEVFormer reference points per pillar
-    sca_points: int = 4  # sampling points per reference point
-    sca_layers: int = 1
-    sca_chunk_cameras: int = 0  # BEVFormer maps sampled at a time (0: all; 1 under activation checkpointing)
+    bevformer_layers: int = 6
+    bevformer_heads: int = 8
+    bevformer_heights: int = 4  # reference points per pillar
+    bevformer_points: int = 8  # spatial cross-attention points per head and level, spread over the heights
+    bevformer_temporal_points: int = 4  # temporal self-attention points per head
+    bevformer_chunk_cameras: int = 0  # camera maps sampled at a time (0: all; 1 under activation checkpointing)
+    num_cams: int = 6  # BEVFormer's camera embeddings
     # Freeze the backbone's BatchNorms (BEVFormer / UniAD: requires_grad=False, norm_eval=True); see ResNetBackbone.
     norm_eval: bool = False
     # Images through the backbone at a time under activation checkpointing, each group recomputed in backward
@@ -76,6 +84,9 @@ class EncoderConfig:
             raise ValueError(f"encoder.style must be 'pytorch' or 'caffe', got {self.style!r}")
         if not -1 <= self.frozen_stages <= 4:
             raise ValueError(f"encoder.frozen_stages must be in -1..4 (mmdet's), got {self.frozen_stages}")
+        if self.feature_levels < 1 or (self.view_transform == "lss" and self.feature_levels != 1):
+            raise ValueError(f"encoder.feature_levels must be >= 1, and 1 for view_transform=lss, got "
+                             f"{self.feature_levels}")
 
 
 @dataclass
@@ -134,6 +145,9 @@ class WorldModelConfig:
         if self.encoder.stride not in (4, 8, 16, 32):
             raise ValueError(f"encoder.stride must be a ResNet stage stride (4, 8, 16, 32), got "
                              f"{self.encoder.stride}")
+        if self.encoder.view_transform == "bevformer" and self.encoder.num_cams != self.num_cameras:
+            raise ValueError(f"encoder.num_cams={self.encoder.num_cams} (BEVFormer's camera embeddings) must equal "
+                             f"num_cameras={self.num_cameras}")
         if self.encoder.backbone_chunk < 0 or (self.encoder.backbone_chunk and not self.encoder.norm_eval):
             raise ValueError(f"encoder.backbone_chunk={self.encoder.backbone_chunk} must be >= 0 and needs "
                              "encoder.norm_eval=true: with trainable BatchNorm each group of images would be "
@@ -152,12 +166,13 @@ def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
                               frozen_stages=cfg.frozen_stages)
     if cfg.weights:
         load_backbone_weights(backbone, cfg.weights)
-    neck = FPNNeck(backbone.out_channels, backbone.out_strides, cfg.channels, cfg.stride)
+    neck = FPNNeck(backbone.out_channels, backbone.out_strides, cfg.channels, cfg.stride, cfg.feature_levels)
     if cfg.view_transform == "lss":
         view = LiftSplatShoot(cfg.channels, cfg.channels, grid, cfg.depth_bins)
     else:
-        view = SpatialCrossAttention(cfg.channels, grid, cfg.sca_heights, cfg.sca_points, cfg.sca_layers,
-                                     cfg.sca_chunk_cameras)
+        view = BEVFormerEncoder(cfg.channels, grid, cfg.num_cams, cfg.bevformer_layers, cfg.bevformer_heads,
+                                cfg.feature_levels, cfg.bevformer_heights, cfg.bevformer_points,
+                                cfg.bevformer_temporal_points, chunk_cameras=cfg.bevformer_chunk_cameras)
     bev_net = BEVResNet(cfg.channels, cfg.bev_blocks, cfg.bev_levels) if cfg.bev_blocks else None
     return BEVEncoder(backbone, neck, view, cfg.stride, bev_net=bev_net, backbone_chunk=cfg.backbone_chunk)
 
@@ -243,13 +258,14 @@ def cpu() -> WorldModelConfig:
 
 def paper() -> WorldModelConfig:
     """Paper Sec. 4.1: ResNet101-DCN, BEV 200 x 200, occupancy 200 x 200 x 16, T = L = 4. The view transform
-    is BEVFormer's spatial cross-attention and the backbone is BEVFormer's and UniAD's, in which the pre-trained
+    is BEVFormer base's encoder (6 layers of temporal self- and spatial cross-attention on 4 FPN levels at
+    strides 8-64, ``models.bevformer``) and the backbone is BEVFormer's and UniAD's, in which the pre-trained
     encoder is fine-tuned: caffe style, frozen BatchNorm and stem + stage 1, to start from the FCOS3D checkpoint
     (``model.encoder.weights=r101_dcn_fcos3d_pretrain.pth``; training refuses random weights)."""
     return WorldModelConfig(
         image_size=(900, 1600), grid=BEVGrid(nx=200, ny=200), occ_size=(200, 200, 16),
-        encoder=EncoderConfig(depth=101, dcn=True, channels=256, stride=16, view_transform="bevformer",
-                              sca_heights=4, sca_points=8, bev_blocks=0,  # BEVFormer: no BEV ResNet
+        encoder=EncoderConfig(depth=101, dcn=True, channels=256, stride=8, feature_levels=4,
+                              view_transform="bevformer", bev_blocks=0,  # BEVFormer: no BEV ResNet
                               # BEVFormer's R101-DCN from FCOS3D: caffe style, frozen stem + stage 1, frozen
                               # BatchNorm; training needs model.encoder.weights (models.weights)
                               style="caffe", frozen_stages=1, norm_eval=True),

@@ -10,7 +10,8 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from driveworld.models.view_transform import LiftSplatShoot, SpatialCrossAttention, scale_intrinsics
+from driveworld.models.bevformer import BEVFormerEncoder
+from driveworld.models.view_transform import LiftSplatShoot, scale_intrinsics
 
 
 class BEVEncoder(nn.Module):
@@ -18,9 +19,10 @@ class BEVEncoder(nn.Module):
 
     Args:
         backbone: images (B * N, 3, H, W) -> list of multi-scale features.
-        neck: that list -> (B * N, C, H / stride, W / stride).
-        view_transform: (B, N, C, h, w) features, feature-scale intrinsics, cam2ego -> (B, C, Y, X).
-        stride: the neck's output stride, used to scale the intrinsics.
+        neck: that list -> (B * N, C, H / stride, W / stride), or a list of such levels at stride, 2 stride, ...
+        view_transform: (B, N, C, h, w) features (LSS) or the list of levels (``BEVFormerEncoder``),
+            intrinsics at the first level's scale, cam2ego -> (B, C, Y, X).
+        stride: the neck's (first) output stride, used to scale the intrinsics.
         bev_net: (B, C, Y, X) -> (B, C, Y, X) after the view transform, or None.
         activation_checkpointing: recompute the view transform in backward (LSS: depth net and pooling;
             BEVFormer: sampled one camera map at a time). ``train.activation_checkpointing`` turns it on together
@@ -33,7 +35,9 @@ class BEVEncoder(nn.Module):
             BatchNorm is refused, since each group would get its own batch statistics.
 
     forward: images (B, N, 3, H, W), intrinsics (B, N, 3, 3) for those images, cam2ego (B, N, 4, 4)
-    -> (B, C, Y, X).
+    -> (B, C, Y, X). With a temporal view transform (``temporal``: BEVFormer's temporal self-attention) also
+    prev_bev (B, C, Y, X), the previous frame's output, and cur2prev (B, 4, 4), current ego -> previous ego
+    coordinates; both None (pre-training, a first frame) is BEVFormer's first-frame behaviour.
     """
 
     def __init__(self, backbone: nn.Module, neck: nn.Module, view_transform: nn.Module, stride: int,
@@ -56,7 +60,16 @@ class BEVEncoder(nn.Module):
         """Whether this forward checkpoints the view transform (only while training)."""
         return self.training and self.activation_checkpointing
 
-    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+    @property
+    def temporal(self) -> bool:
+        """Whether forward reads the previous BEV (``prev_bev`` / ``cur2prev``)."""
+        return getattr(self.view_transform, "temporal", False)
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
+                prev_bev: torch.Tensor | None = None, cur2prev: torch.Tensor | None = None) -> torch.Tensor:
+        if not self.temporal and (prev_bev is not None or cur2prev is not None):
+            raise ValueError(f"{type(self.view_transform).__name__} has no temporal self-attention: prev_bev / "
+                             "cur2prev need view_transform=bevformer")
         b, n = images.shape[:2]
         flat = images.flatten(0, 1)
         if self.checkpointing() and 0 < self.backbone_chunk < len(flat):
@@ -65,10 +78,12 @@ class BEVEncoder(nn.Module):
         else:
             levels = self.backbone(flat)
         feats = self.neck(levels)
-        feats = feats.view(b, n, *feats.shape[1:])
+        maps = [f.view(b, n, *f.shape[1:]) for f in (feats if isinstance(feats, list) else [feats])]
         k = scale_intrinsics(intrinsics, self.stride)
-        if isinstance(self.view_transform, LiftSplatShoot | SpatialCrossAttention) and self.checkpointing():
-            bev = self.view_transform(feats, k, cam2ego, checkpointing=True)
+        if isinstance(self.view_transform, BEVFormerEncoder):
+            bev = self.view_transform(maps, k, cam2ego, prev_bev, cur2prev, checkpointing=self.checkpointing())
+        elif isinstance(self.view_transform, LiftSplatShoot) and self.checkpointing():
+            bev = self.view_transform(maps[0], k, cam2ego, checkpointing=True)
         else:
-            bev = self.view_transform(feats, k, cam2ego)
+            bev = self.view_transform(maps[0], k, cam2ego)
         return bev if self.bev_net is None else self.bev_net(bev)

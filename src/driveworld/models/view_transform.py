@@ -8,20 +8,17 @@ Two options, as the paper allows either "Transformers [DETR3D/BEVFormer] or LSS 
   assignment depends on the cameras only, so it is precomputed as flat point, pixel and pillar indices sorted
   by pillar and reused while the rig repeats; the feature work is then a gather and a segment sum
   (``index_add`` over the sorted pillar indices), with an explicit backward of the same form (``_BEVPool``).
-* ``SpatialCrossAttention`` (BEVFormer, Li et al. 2022): learned BEV queries; each pillar carries reference
-  points at several heights, projected into every camera; features are sampled bilinearly around them with
-  learned offsets and attention weights and averaged over the cameras that see the pillar. Where memory
-  matters (``chunk_cameras``, or activation checkpointing) the feature maps are sampled a few at a time, each
-  chunk recomputed in backward, so the (B * N, C, Q, K) samples never exist at once.
+* the BEVFormer encoder (Li et al. 2022), in ``models.bevformer``: learned BEV queries with temporal self-attention
+  and spatial cross-attention over multi-scale features; it uses ``project_references`` and
+  ``_sample_and_weigh`` below (deformable sampling of camera maps around projected reference points).
 
-Conventions: ego frame x forward, y left, z up; cameras in OpenCV axes. Both modules take camera features
+Conventions: ego frame x forward, y left, z up; cameras in OpenCV axes. Both take camera features
 (B, N, C, h, w) with intrinsics already scaled to that feature map (``scale_intrinsics``) and return BEV
 (B, C, Y, X), where cell (iy, ix) has its centre at x = x0 + (ix + 0.5) dx, y = y0 + (iy + 0.5) dy.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -323,120 +320,7 @@ def _sample_and_weigh(maps: torch.Tensor, ref: torch.Tensor, offsets: torch.Tens
     return torch.einsum("mcqk,mqk->mcq", sampled, weight)
 
 
-class _SCALayer(nn.Module):
-    """One spatial cross-attention layer with post-norm residuals and an FFN."""
-
-    def __init__(self, channels: int, num_heights: int, num_points: int) -> None:
-        super().__init__()
-        self.num_heights, self.num_points = num_heights, num_points
-        self.offsets = nn.Linear(channels, num_heights * num_points * 2)
-        self.weights = nn.Linear(channels, num_heights * num_points)
-        self.proj = nn.Linear(channels, channels)
-        self.norm1 = nn.LayerNorm(channels)
-        self.ffn = nn.Sequential(nn.Linear(channels, 2 * channels), nn.ReLU(inplace=True),
-                                 nn.Linear(2 * channels, channels))
-        self.norm2 = nn.LayerNorm(channels)
-        # Deformable-DETR init: zero weights, points start on a unit ring around each reference.
-        nn.init.zeros_(self.offsets.weight)
-        angle = torch.arange(num_points) * (2 * math.pi / num_points)
-        ring = torch.stack([angle.cos(), angle.sin()], dim=-1)
-        with torch.no_grad():
-            self.offsets.bias.copy_(ring.repeat(num_heights, 1).reshape(-1))
-        nn.init.zeros_(self.weights.weight)
-        nn.init.zeros_(self.weights.bias)
-
-    def forward(self, query: torch.Tensor, value: torch.Tensor, ref: torch.Tensor, visible: torch.Tensor,
-                chunk: int = 0) -> torch.Tensor:
-        """query (B, Q, C), value (B, N, C, h, w), ref (B, N, Q, Z, 2), visible (B, N, Q, Z) -> (B, Q, C).
-
-        ``chunk`` = 0 samples all B * N maps at once: the (B * N, C, Q, Z * P) samples are one tensor, which the
-        weighted sum keeps for backward (31.5 GB at the paper setting). ``chunk`` = k > 0 samples k maps (of
-        the flattened B * N) at a time, each chunk under activation checkpointing while gradients are
-        recorded, and accumulates the camera sum as it goes: only one chunk's samples exist, in forward and
-        again in backward, for one more ``grid_sample`` per chunk. Both give the same result.
-        """
-        b, q, c = query.shape
-        n = value.shape[1]
-        z, p = self.num_heights, self.num_points
-        offsets = self.offsets(query).view(b, q, z, p, 2)
-        attn = self.weights(query).view(b, q, z * p).softmax(dim=-1)
-        maps, ref, visible_maps = value.flatten(0, 1), ref.flatten(0, 1), visible.flatten(0, 1)
-        if chunk <= 0:
-            per_camera = _sample_and_weigh(maps, ref, offsets[:, None].expand(b, n, q, z, p, 2).flatten(0, 1),
-                                           attn[:, None].expand(b, n, q, z * p).flatten(0, 1), visible_maps)
-            total = per_camera.view(b, n, c, q).sum(dim=1)
-        else:
-            total = None
-            frame = torch.arange(b * n, device=query.device) // n  # (B * N,) batch row of every map
-            save = torch.is_grad_enabled()
-            for i in range(0, b * n, chunk):
-                rows = frame[i:i + chunk]
-                args = (maps[i:i + chunk], ref[i:i + chunk], offsets.index_select(0, rows),
-                        attn.index_select(0, rows), visible_maps[i:i + chunk])
-                part = (checkpoint(_sample_and_weigh, *args, use_reentrant=False) if save
-                        else _sample_and_weigh(*args))
-                # the sum over cameras, in the dtype of the unchunked path
-                total = (part.new_zeros(b, c, q) if total is None else total).index_add(0, rows, part)
-        cameras = visible.any(dim=-1).sum(dim=1).clamp(min=1).to(total.dtype)  # (B, Q)
-        agg = total / cameras[:, None]
-        query = self.norm1(query + self.proj(agg.transpose(1, 2)))
-        return self.norm2(query + self.ffn(query))
-
-
-# Camera feature maps sampled at a time by SpatialCrossAttention where no backward is recorded (eval, no_grad).
+# Camera feature maps the BEVFormer encoder samples at a time where no backward is recorded (eval, no_grad): at
+# the paper size one map's samples on one level are 256 channels x 200 x 200 queries x 8 points = 0.33 GB in fp32,
+# and a clip's T = 4 frames of 6 cameras are 24 maps.
 EVAL_CHUNK_CAMERAS = 1
-
-
-class SpatialCrossAttention(nn.Module):
-    """BEVFormer-style view transform (Li et al. 2022, Sec. 3.3): (B, N, C, h, w) features -> (B, C, Y, X) BEV.
-
-    Args:
-        channels: C of features, queries and output.
-        grid: BEV extent; each pillar has ``num_heights`` reference points evenly spread over z_range.
-        num_points: sampling points per reference point.
-        num_layers: stacked cross-attention layers.
-        chunk_cameras: 0 samples every camera feature map at once in training; k > 0 samples k maps at a time,
-            each chunk recomputed in backward (``_SCALayer.forward``). Same outputs and gradients, less memory,
-            one more ``grid_sample`` per map in backward.
-
-    forward(feats, intrinsics (B, N, 3, 3) at feature scale, cam2ego (B, N, 4, 4), checkpointing=False):
-    ``checkpointing`` (activation checkpointing) samples one map at a time unless ``chunk_cameras`` says
-    otherwise. In eval mode or without gradients the maps are sampled ``chunk_cameras`` (else
-    ``EVAL_CHUNK_CAMERAS``) at a time: nothing is kept for backward there, so chunking costs no recomputation,
-    and the all-camera samples (B * N, C, Q, Z * P) would be the largest tensor of the forward pass: at the
-    paper size one map's are 256 channels x 200 x 200 queries x 4 x 8 points = 1.3 GB in fp32, and a clip's
-    T = 4 frames of 6 cameras are 24 maps (the 31.5 GB of ``_SCALayer.forward``).
-    """
-
-    def __init__(self, channels: int, grid: BEVGrid, num_heights: int = 4, num_points: int = 4,
-                 num_layers: int = 1, chunk_cameras: int = 0) -> None:
-        super().__init__()
-        if chunk_cameras < 0:
-            raise ValueError(f"chunk_cameras must be >= 0, got {chunk_cameras}")
-        self.grid = grid
-        self.chunk_cameras = chunk_cameras
-        self.queries = nn.Embedding(grid.ny * grid.nx, channels)
-        nn.init.normal_(self.queries.weight, std=0.02)
-        self.value = nn.Conv2d(channels, channels, 1)
-        self.layers = nn.ModuleList(_SCALayer(channels, num_heights, num_points) for _ in range(num_layers))
-        z0, z1 = grid.z_range
-        heights = z0 + (torch.arange(num_heights) + 0.5) * (z1 - z0) / num_heights
-        xy = grid.cell_centres().reshape(-1, 1, 2).expand(-1, num_heights, 2)
-        refs = torch.cat([xy, heights[None, :, None].expand(xy.shape[0], -1, 1)], dim=-1)
-        self.register_buffer("references", refs, persistent=False)  # (Y * X, Z, 3)
-        self._cache = _GeometryCache()
-
-    def forward(self, feats: torch.Tensor, intrinsics: torch.Tensor, cam2ego: torch.Tensor,
-                checkpointing: bool = False) -> torch.Tensor:
-        b, n, c, h, w = feats.shape
-        ref, visible = self._cache.get(intrinsics, cam2ego, (h, w), lambda k, e, s: project_references(
-            self.references.float(), k, e, s))
-        if self.training and torch.is_grad_enabled():
-            chunk = self.chunk_cameras or (1 if checkpointing else 0)
-        else:
-            chunk = self.chunk_cameras or EVAL_CHUNK_CAMERAS
-        value = self.value(feats.flatten(0, 1)).view(b, n, c, h, w)
-        query = self.queries.weight[None].expand(b, -1, -1)
-        for layer in self.layers:
-            query = layer(query, value, ref.to(value.dtype), visible, chunk=chunk)
-        return query.transpose(1, 2).reshape(b, c, self.grid.ny, self.grid.nx)

@@ -269,3 +269,32 @@ def torch_bytes(obj: object) -> bytes:
     buf = io.BytesIO()
     torch.save(obj, buf)
     return buf.getvalue()
+
+
+def bevformer_mmdet_state(view: dict[str, torch.Tensor]) -> OrderedDict[str, torch.Tensor]:
+    """A ``BEVFormerEncoder``'s state dict (its own names) -> BEVFormer's names in an mmdet3d checkpoint
+    (``pts_bbox_head.bev_embedding``, ``.positional_encoding``, ``.transformer.{level,cams}_embeds`` and
+    ``.transformer.encoder.layers.*``): the names match up to ``bevformer.MMDET_PREFIXES``' prefixes."""
+    from driveworld.models.bevformer import MMDET_PREFIXES
+
+    out = OrderedDict()
+    for k, v in view.items():
+        prefix = next((p for p in MMDET_PREFIXES if k.startswith(p)), None)
+        if prefix is None:
+            raise ValueError(f"view_transform.{k}: not a BEVFormer encoder tensor")
+        out[MMDET_PREFIXES[prefix] + k[len(prefix):]] = v.contiguous()
+    return out
+
+
+def bevformer_from_mmdet(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The inverse of ``bevformer_mmdet_state``: the BEVFormer encoder tensors of an mmdet3d state dict under
+    ``BEVFormerEncoder``'s names (the decoder, the detection branches and the backbone are left out)."""
+    from driveworld.models.bevformer import MMDET_PREFIXES
+
+    theirs = {v: k for k, v in MMDET_PREFIXES.items()}
+    out = {}
+    for k, v in state.items():
+        prefix = next((p for p in theirs if k.startswith(p)), None)
+        if prefix is not None:
+            out[theirs[prefix] + k[len(prefix):]] = v
+    return out

@@ -5,7 +5,7 @@
   ``autograd_bev_pool`` (the model's path before issue #9: the same forward, differentiated by autograd) and
   ``naive_bev_pool`` (geometry recomputed every call, the full depth x context outer product of every frustum
   point scattered, out-of-grid points into a dump row).
-* ``compare_sca``: memory of a BEVFormer-style layer sampling all camera maps at once and one at a time.
+* ``compare_sca``: memory of a BEVFormer spatial cross-attention sampling all camera maps at once and one at a time.
 * ``compare_lss``: our encoder (neck + LSS view transform) at lift-splat-shoot's setting.
 * ``compare_rssm``: our MSSM at MILE's RSSM sizes against ``MinimalRSSM``, a reference written to those sizes.
 """
@@ -24,6 +24,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from driveworld.bench.peak import DTYPES, PeakMemory, median, synchronize, time_interleaved
 from driveworld.bench.step import Step, autocast, nuscenes_rig
 from driveworld.models import view_transform
+from driveworld.models.bevformer import BEVFormerEncoder
 from driveworld.models.build import EncoderConfig, build_encoder
 from driveworld.models.encoder import BEVEncoder
 from driveworld.models.losses import balanced_kl, gaussian_kl
@@ -33,7 +34,6 @@ from driveworld.models.view_transform import (
     BEVGrid,
     LiftSplatShoot,
     PoolGeometry,
-    SpatialCrossAttention,
     bev_pool,
     frustum_points,
     project_references,
@@ -137,39 +137,44 @@ def pooling_step_ab(step: Step, repeats: int = 5, warmup: int = 1) -> dict[str, 
 def compare_sca(device: torch.device, bev: int = 100, channels: int = 256, cameras: int = 6, frames: int = 1,
                 feature_hw: tuple[int, int] = (56, 100), heights: int = 4, points: int = 8, repeats: int = 2,
                 paths: tuple[str, ...] = ("whole", "chunked")) -> dict[str, object]:
-    """Peak memory and seconds of forward + backward of one paper-preset SCA layer (``frames`` x six cameras,
-    features at 1/16 of 900 x 1600, ``bev`` x ``bev`` queries, heights x points samples each) on the nuScenes
-    rig: "whole" samples the B * N maps at once, "chunked" one at a time under checkpointing (the model's
-    ``chunk=1``, what activation checkpointing uses). ``sampling_tensor_gb``: the size of the whole path's
-    (B * N, C, Q, K) float32 samples, which its weighted sum keeps for backward."""
+    """Peak memory and seconds of forward + backward of one paper-preset spatial cross-attention on one feature
+    level (``frames`` x six cameras, features at 1/16 of 900 x 1600, ``bev`` x ``bev`` queries, 8 heads of
+    ``points`` samples around ``heights`` reference points each) on the nuScenes rig: "whole" samples the B * N
+    maps at once, "chunked" one at a time under checkpointing (the model's ``chunk=1``, what activation
+    checkpointing uses). ``sampling_tensor_gb``: the size of the whole path's (B * N, C, Q, P) float32
+    samples, which its weighted sum keeps for backward."""
     unknown = set(paths) - {"whole", "chunked"}
     if unknown or not paths:
         raise ValueError(f"paths must be among 'whole', 'chunked', got {paths}")
     grid = BEVGrid(nx=bev, ny=bev)
-    sca = SpatialCrossAttention(channels, grid, heights, points).to(device).train()
-    layer = sca.layers[0]
-    nn.init.normal_(layer.offsets.weight, std=0.01)  # non-trivial offsets and weights, so the paths can differ
-    nn.init.normal_(layer.weights.weight, std=0.01)
+    encoder = BEVFormerEncoder(channels, grid, cameras, num_layers=1, num_levels=1, num_heights=heights,
+                               num_points=points).to(device).train()
+    layer = encoder.encoder["layers"][0].attentions[1]
+    att = layer.deformable_attention
+    nn.init.normal_(att.sampling_offsets.weight, std=0.01)  # non-trivial offsets and weights: the paths can differ
+    nn.init.normal_(att.attention_weights.weight, std=0.01)
     intrinsics, cam2ego = nuscenes_rig(cameras, (900, 1600))
     k = scale_intrinsics(intrinsics, 16).expand(frames, -1, -1, -1).to(device)
-    ref, visible = project_references(sca.references, k, cam2ego.expand(frames, -1, -1, -1).to(device),
+    ref, visible = project_references(encoder.references, k, cam2ego.expand(frames, -1, -1, -1).to(device),
                                       feature_hw)
+    refs, visible = [ref], visible.any(dim=-1)
     g = torch.Generator().manual_seed(0)
     value = torch.randn(frames, cameras, channels, *feature_hw, generator=g).to(device).requires_grad_()
-    query = sca.queries.weight[None].expand(frames, -1, -1)
+    query = encoder.bev_embedding.weight[None].expand(frames, -1, -1)
+    pos = encoder.positional_encoding().detach()
     chunks = {"whole": 0, "chunked": 1}
     memory = PeakMemory(device)
     maps, queries = frames * cameras, bev * bev
     out: dict[str, object] = {"setting": {"bev": [bev, bev], "channels": channels, "cameras": cameras,
                                           "frames": frames, "feature_hw": list(feature_hw),
-                                          "points": heights * points},
-                              "sampling_tensor_gb": maps * channels * queries * heights * points * 4 / 1e9}
+                                          "points": points},
+                              "sampling_tensor_gb": maps * channels * queries * points * 4 / 1e9}
     results = {}
     for name in paths:
         def fwd_bwd(chunk: int = chunks[name]) -> torch.Tensor:
             layer.zero_grad(set_to_none=True)
             value.grad = None
-            result = layer(query, value, ref, visible, chunk=chunk)
+            result = layer(query, pos, [value], refs, visible, chunk=chunk)
             result.square().mean().backward()
             return result.detach()
 
