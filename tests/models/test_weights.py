@@ -21,9 +21,10 @@ from safetensors.torch import load_file, save_file
 from driveworld.config import ConfigError, apply_overrides, run_preset, to_yaml
 from driveworld.keys import IMAGE_MEAN, IMAGE_STD
 from driveworld.models.backbone import CAFFE_MEAN, ResNetBackbone, load_backbone_weights
+from driveworld.models.bevformer import BEVFormerEncoder
 from driveworld.models.build import build_world_model, preset
 from driveworld.models.downstream import DownstreamConfig, build_downstream, load_pretrained
-from driveworld.models.weights import check_initialisation, mmdet_checkpoint
+from driveworld.models.weights import bevformer_from_mmdet, check_initialisation, mmdet_checkpoint
 from driveworld.pretrain import export_encoder
 from driveworld.pretrain import main as pretrain_main
 from driveworld.train.checkpoint import CheckpointError, save_checkpoint
@@ -262,3 +263,23 @@ def test_torchvision_export_loads_strictly(tmp_path):
     model = build_downstream(cfg.model, DownstreamConfig(tasks=("mapping",), init=str(tmp_path / "r18.pth")))
     own = world.encoder.backbone.state_dict()
     assert all(torch.equal(model.encoder.backbone.state_dict()[k], v) for k, v in own.items())
+
+
+def test_mmdet_export_writes_a_bevformer_encoder_under_bevformers_names(tmp_path):
+    _, world = _pretrained(tmp_path, "model.encoder.view_transform=bevformer", "model.encoder.feature_levels=2",
+                             "model.encoder.bevformer_layers=1", "model.encoder.num_cams=2")
+    view = world.encoder.view_transform
+    assert isinstance(view, BEVFormerEncoder)
+    mm = export_encoder(tmp_path / "run", tmp_path / "bevformer.pth", "mmdet")
+    state = torch.load(tmp_path / "bevformer.pth", weights_only=True)["state_dict"]
+    backbone = {k for k in state if k.startswith("img_backbone.")}
+    assert len(backbone) == len(world.encoder.backbone.state_dict()) and mm["tensors"] == len(state)
+    ours = {k for k in state if k.startswith("pts_bbox_head.")}
+    assert ours == set(state) - backbone and len(ours) == len(view.state_dict())
+    assert {"pts_bbox_head.bev_embedding.weight", "pts_bbox_head.positional_encoding.row_embed.weight",
+            "pts_bbox_head.transformer.level_embeds", "pts_bbox_head.transformer.cams_embeds",
+            "pts_bbox_head.transformer.encoder.layers.0.attentions.1.deformable_attention.sampling_offsets.weight",
+            } <= ours
+    back = bevformer_from_mmdet(state)
+    assert back.keys() == view.state_dict().keys()
+    assert all(torch.equal(back[k], v) for k, v in view.state_dict().items())
