@@ -267,7 +267,7 @@ def test_torchvision_export_loads_strictly(tmp_path):
 
 def test_mmdet_export_writes_a_bevformer_encoder_under_bevformers_names(tmp_path):
     _, world = _pretrained(tmp_path, "model.encoder.view_transform=bevformer", "model.encoder.feature_levels=2",
-                             "model.encoder.bevformer_layers=1", "model.encoder.num_cams=2")
+                             "model.encoder.bevformer_layers=1")
     view = world.encoder.view_transform
     assert isinstance(view, BEVFormerEncoder)
     mm = export_encoder(tmp_path / "run", tmp_path / "bevformer.pth", "mmdet")

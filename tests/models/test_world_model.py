@@ -181,8 +181,7 @@ def test_objectives_and_ablation_rows_share_the_initial_weights_of_shared_module
 
 
 def test_bevformer_view_transform_trains(debug_cfg, synthetic_batch):
-    encoder = dataclasses.replace(debug_cfg.encoder, view_transform="bevformer", feature_levels=2, bevformer_layers=2,
-                                  num_cams=debug_cfg.num_cameras)
+    encoder = dataclasses.replace(debug_cfg.encoder, view_transform="bevformer", feature_levels=2, bevformer_layers=2)
     cfg = dataclasses.replace(debug_cfg, encoder=encoder)
     model = _model(cfg)
     assert isinstance(model.encoder.view_transform, BEVFormerEncoder) and model.encoder.temporal

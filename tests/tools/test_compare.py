@@ -65,7 +65,7 @@ def test_compare_sca_paths_agree_at_tiny_sizes():
     result = compare_sca(torch.device("cpu"), bev=6, channels=8, frames=2, feature_hw=(4, 11), heights=2, points=2,
                          repeats=1)
     assert result["setting"]["frames"] == 2 and result["max_abs_diff"] < 1e-5
-    assert result["sampling_tensor_gb"] == 2 * 6 * 8 * 36 * 4 * 4 / 1e9
+    assert result["sampling_tensor_gb"] == 2 * 6 * 8 * 36 * 2 * 4 / 1e9  # maps x C x queries x points x 4 B
     for path in ("whole", "chunked"):
         assert result[path]["fwd_bwd_s"] > 0 and math.isfinite(result[path]["peak_gb"])
     only = compare_sca(torch.device("cpu"), bev=6, channels=8, feature_hw=(4, 11), heights=2, points=2, repeats=1,

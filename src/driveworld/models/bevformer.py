@@ -16,8 +16,9 @@ embedding go through ``num_layers`` layers in BEVFormer's operation order
 * Spatial cross-attention (Sec. 3.3, ``SpatialCrossAttention`` around ``MSDeformableAttention3D``): each
   pillar has ``num_heights`` reference points, projected into every camera; every head samples ``num_points``
   points per level around them (split evenly over the heights) on each FPN level, and the result is averaged
-  over the cameras that see the pillar. Camera maps are sampled ``chunk`` at a time where memory matters,
-  each chunk recomputed in backward (``_SCA_CHUNKING`` below).
+  over the cameras that see the pillar (BEVFormer samples all heights of a pillar in every camera that sees
+  any of them). Camera maps are sampled ``chunk`` at a time where memory matters, each chunk recomputed in
+  backward (``SpatialCrossAttention.forward``).
 
 Parameter names are BEVFormer's (``bev_embedding``, ``positional_encoding.{row,col}_embed``, ``level_embeds``,
 ``cams_embeds``, ``encoder.layers.{i}.attentions.{0,1}``, ``ffns.0``, ``norms.{0,1,2}``) and so are the shapes
@@ -139,13 +140,15 @@ class MSDeformableAttention3D(nn.Module):
 
 
 def _sample_levels(values: list[torch.Tensor], refs: list[torch.Tensor], offsets: torch.Tensor,
-                   attn: torch.Tensor, visible: torch.Tensor, heads: int) -> torch.Tensor:
+                   attn: torch.Tensor, rows: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """Multi-level, multi-head deformable sampling of M camera maps -> (M, C, Q).
 
-    values: per level (M, C, h_l, w_l); refs: per level (M, Q, Z, 2) pixels of that level; offsets (M, Q, H, L,
-    P / Z, Z, 2) pixels (BEVFormer's point layout: point-major, height-minor); attn (M, Q, H, L, P / Z, Z),
-    softmaxed over levels x points; visible (M, Q) whether the camera sees the pillar at all.
+    values: per level (M, C, h_l, w_l); refs: per level (M, Q, Z, 2) pixels of that level; offsets (B, Q, H, L,
+    P / Z, Z, 2) pixels (BEVFormer's point layout: point-major, height-minor) and attn (B, Q, H, L, P / Z, Z),
+    softmaxed over levels x points, of every batch row, picked per map by ``rows`` (M,) here, so a checkpointed
+    chunk keeps no copy of them for backward; visible (M, Q) whether the camera sees the pillar at all.
     """
+    offsets, attn = offsets.index_select(0, rows), attn.index_select(0, rows)
     m, q, h, _, pz, z, _ = offsets.shape
     total = None
     for lvl, (maps, ref) in enumerate(zip(values, refs, strict=True)):
@@ -196,8 +199,8 @@ class SpatialCrossAttention(nn.Module):
         total = None
         for i in range(0, b * n, step):
             rows = frame[i:i + step]
-            args = ([v[i:i + step] for v in values], [r[i:i + step] for r in refs], offsets.index_select(0, rows),
-                    attn.index_select(0, rows), seen[i:i + step], h)
+            args = ([v[i:i + step] for v in values], [r[i:i + step] for r in refs], offsets, attn, rows,
+                    seen[i:i + step])
             part = (checkpoint(_sample_levels, *args, use_reentrant=False) if chunk > 0 and torch.is_grad_enabled()
                     else _sample_levels(*args))
             total = (part.new_zeros(b, c, q) if total is None else total).index_add(0, rows, part)

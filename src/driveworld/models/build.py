@@ -237,7 +237,8 @@ def debug() -> WorldModelConfig:
     return WorldModelConfig(
         observe_steps=2, imagine_steps=2, num_cameras=2, image_size=(32, 88),
         grid=BEVGrid(nx=25, ny=25), occ_size=(25, 25, 4),
-        encoder=EncoderConfig(depth=18, base_width=16, channels=32, stride=8, depth_bins=(1.0, 41.0, 2.5)),
+        encoder=EncoderConfig(depth=18, base_width=16, channels=32, stride=8, depth_bins=(1.0, 41.0, 2.5),
+                              num_cams=2),  # num_cams: the BEVFormer encoder's, when tests switch to it
         mssm=MSSMConfig(embed_dim=64, hidden_dim=64, state_dim=16, memory_size=4, memory_heads=2,
                         num_objects=4),
         decoder=DecoderConfig(channels=32, upsamples=2, occ_channels=8, policy_hidden=64),
