@@ -31,7 +31,14 @@ from driveworld.eval.downstream import evaluate, markdown_tables
 from driveworld.models.downstream import TASKS, DownstreamModel, build_downstream
 from driveworld.models.weights import check_initialisation
 from driveworld.train import rng
-from driveworld.train.checkpoint import CheckpointError, atomic_write, atomic_write_json, load_checkpoint
+from driveworld.train.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    atomic_write_json,
+    check_weights,
+    find_latest,
+    load_checkpoint,
+)
 from driveworld.train.compat import check_index, index_file, resolve_run
 from driveworld.train.distributed import barrier, init_distributed, shutdown
 from driveworld.train.loop import train
@@ -136,12 +143,19 @@ def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
     try:
         dataset = downstream_dataset(cfg, "train")
         cfg, _ = resolve_steps(cfg, len(dataset), env.world_size)  # train.epochs -> steps, into config.yaml
-        open_run_dir(cfg, out_dir, resume, env.is_main)
+        cfg = open_run_dir(cfg, out_dir, resume, env.is_main)
+        # A resumed run's own checkpoint holds every weight: --init is not read again (the pre-training run may
+        # have written or pruned checkpoints since, and its file may be gone). The model is built as from
+        # scratch, which draws the same initial weights and RNG stream, then train() loads the checkpoint.
+        resuming = resume and find_latest(out_dir / "checkpoints") is not None
         init = cfg.downstream.init
-        if init != "scratch" and Path(init).is_dir():  # a run directory: its latest complete checkpoint
-            cfg = apply_overrides(cfg, [f"downstream.init={load_checkpoint(init).path}"])
+        build = cfg.downstream
+        if resuming:
+            build = apply_overrides(cfg, ["downstream.init=scratch"]).downstream
+        elif init != "scratch" and Path(init).is_dir():  # a run directory: its latest complete checkpoint
+            build = apply_overrides(cfg, [f"downstream.init={init_checkpoint(init)}"]).downstream
         rng.seed_all(cfg.train.seed)
-        model = build_downstream(cfg.model, cfg.downstream)
+        model = build_downstream(cfg.model, build)
         result = train(model, dataset, collate_clips, cfg, out_dir, env=env, resume=resume, epoch_keys=True,
                        evaluate=PeriodicEvaluator(cfg), name="finetune")
         metrics: dict = {}
@@ -152,6 +166,15 @@ def run_finetune(cfg: RunConfig, out_dir: Path, resume: bool = False) -> dict:
     finally:
         shutdown(env)
     return {"rank": env.rank, "status": result.status, "step": result.step, "eval": metrics, "out_dir": str(out_dir)}
+
+
+def init_checkpoint(run: str | Path) -> Path:
+    """The checkpoint a ``--init RUN_DIR`` fine-tuning starts from: RUN's latest complete one."""
+    found = find_latest(Path(run))
+    if found is None:
+        raise CheckpointError(f"--init {run}: no complete checkpoint in that run directory (a pre-training run "
+                              "writes them to checkpoints/)")
+    return found
 
 
 def _nuscenes_options(cfg: RunConfig, results: Path) -> dict:
@@ -199,10 +222,8 @@ def run_evaluate(ckpt: str | Path, data: str | None = None, out: str | Path | No
     if split not in splits and split != "val":
         raise ConfigError(f"--split {split!r}: {index.path} has no such split; its splits are {splits}")
     model = build_downstream(cfg.model, cfg.downstream)
-    missing, unexpected = model.load_state_dict(loaded.weights, strict=False)
-    if missing or unexpected:
-        raise CheckpointError(f"{loaded.path} is not a fine-tuned downstream model of this configuration: "
-                              f"{len(missing)} missing keys (e.g. {missing[:3]}), {len(unexpected)} unexpected")
+    check_weights(loaded, model.state_dict(), "a fine-tuned downstream model of its configuration")
+    model.load_state_dict(loaded.weights)
     run_dir = loaded.path.parent.parent
     options, out_dir = {}, Path(out) if out is not None else run_dir
     if fmt == "nuscenes":

@@ -341,7 +341,8 @@ def load_pretrained(model: DownstreamModel, path: str | Path) -> LoadReport:
     ``encoder.*`` and ``prompt.*`` tensors transfer; the world model's own decoders are reported as unexpected
     and the heads as missing. Loaded / missing / unexpected names are logged and returned. A transfer that
     loads no backbone tensor, or only part of it, and a transferable tensor of another shape (a checkpoint of
-    another preset) raise ValueError.
+    another preset) raise ValueError, as does a tensor of an integer dtype or with NaN / Inf values
+    (``weights.check_values``).
     """
     state, meta = weights.read_tensors(path)
     own = model.state_dict()
@@ -366,6 +367,7 @@ def load_pretrained(model: DownstreamModel, path: str | Path) -> LoadReport:
         found = sum(k in take for k in backbone)
         raise ValueError(f"{path}: {found} of the encoder's {len(backbone)} backbone tensors are in the file"
                          f" (missing {absent[:3]}): not a pre-trained DriveWorld encoder of this preset")
+    weights.check_values(path, take, own)
     model.load_state_dict(take, strict=False)
     report = LoadReport(sorted(take), sorted(set(own) - set(take)), sorted(set(state) - set(take)))
     log.info("loaded %d tensors from %s (%s)", len(report.loaded), path, _summary(report.loaded))

@@ -86,6 +86,23 @@ def read_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     return dict(obj), meta
 
 
+def check_values(path: str | Path, state: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> None:
+    """ConfigError naming the first tensor of ``state`` that would load wrongly into ``own`` (the model's state
+    dict, same names): a floating-point tensor of the model given by one of another kind (int8 / bool: a
+    quantised or damaged file, which ``load_state_dict`` would silently cast), or a NaN / Inf value (a diverged
+    run: every forward pass would then be NaN)."""
+    for name, tensor in state.items():
+        target = own.get(name)
+        if target is None or not target.is_floating_point():
+            continue  # integer buffers (num_batches_tracked) are counts
+        if not tensor.is_floating_point():
+            raise _config_error(f"{path}: tensor {name} is {str(tensor.dtype).removeprefix('torch.')}, expected a "
+                                f"floating-point tensor like the model's {str(target.dtype).removeprefix('torch.')} "
+                                "(a quantised or damaged file)")
+        if not bool(torch.isfinite(tensor).all()):
+            raise _config_error(f"{path}: tensor {name} holds NaN or Inf values (a diverged run, or a damaged file)")
+
+
 def split_backbone(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], str, list[str]]:
     """(backbone tensors under ``ResNetBackbone`` names, the prefix they had, the file's other keys).
 
@@ -164,6 +181,7 @@ def load_backbone(backbone: ResNetBackbone, path: str | Path, state: dict | None
             f"{path}: not a ResNet-{backbone.depth} of base width {backbone.base_width} (model.encoder.depth / "
             f"base_width / dcn): {len(required)} missing {required[:3]}, {len(unexpected)} unexpected "
             f"{unexpected[:3]}, {len(wrong)} of other shapes {wrong[:3]}")
+    check_values(path, sub, own)
     backbone.load_state_dict(sub, strict=False)
     where = f"{path} ({PREFIXES[prefix]} layout{f', prefix {prefix!r}' if prefix else ''})"
     log.info("backbone: loaded %d tensors from %s: %s", len(sub), where, _modules(list(sub)))

@@ -236,9 +236,107 @@ def safe_torch_load(path: str | Path) -> object:
         raise CheckpointError(f"{path}: not a readable torch.save file ({err})") from None
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
+# The sidecar fields driveworld reads, with their JSON types. Only "step" is always required: a resume needs
+# "config" and "global_batch" (``RESUME_SIDECAR``), evaluate / visualize "config" (or the run's config.yaml).
+SIDECAR_TYPES: dict[str, type] = {"step": int, "config": str, "global_batch": int, "world_size": int, "epoch": int,
+                                  "position": int, "format": int, "config_hash": str}
+RESUME_SIDECAR = ("config", "global_batch")
+# What ``train`` restores from a state file, with its type; "rng" holds at least RNG_KEYS.
+RESUME_STATE: dict[str, type] = {"optimizer": dict, "scheduler": dict, "rng": dict, "skipped_steps": int}
+RNG_KEYS = ("python", "numpy", "torch")
+
+
+def _kind(value: object) -> str:
+    return {bool: "boolean", int: "integer", float: "number", str: "string", dict: "object", list: "list",
+            type(None): "null"}.get(type(value), type(value).__name__)
+
+
+def _expected(kind: type) -> str:
+    return {int: "an integer", str: "a string", dict: "an object"}[kind]
+
+
+def _typed(value: object, kind: type) -> bool:
+    return isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+
+
+def read_sidecar(sidecar: str | Path, require: tuple[str, ...] = ()) -> dict:
+    """A checkpoint's sidecar, checked: a JSON object whose ``step`` is a non-negative integer equal to the step
+    of the file name, every field of ``SIDECAR_TYPES`` it holds of that type (``config`` a run config), and the
+    fields ``require`` present. CheckpointError naming the file and the field otherwise."""
+    sidecar = Path(sidecar)
+    what = "a JSON object with an integer 'step'"
+    try:
+        meta = json.loads(sidecar.read_bytes().decode("utf-8"))
+        if not isinstance(meta, dict):
+            raise TypeError(f"a JSON {_kind(meta)}")
+        step = meta["step"]
+    except (OSError, ValueError, TypeError, KeyError) as err:  # JSONDecodeError / UnicodeDecodeError: ValueErrors
+        raise CheckpointError(f"{sidecar}: not a checkpoint sidecar (expected {what}; {type(err).__name__}: {err})"
+                              ) from None
+    for field in ("step", *require):
+        if field not in meta:
+            raise CheckpointError(f"{sidecar}: the sidecar lacks the field '{field}' (driveworld writes "
+                                  f"{', '.join(sorted(SIDECAR_TYPES))}); the checkpoint cannot be used here")
+    for field, kind in SIDECAR_TYPES.items():
+        if field in meta and not _typed(meta[field], kind):
+            raise CheckpointError(f"{sidecar}: field '{field}' is a {_kind(meta[field])} ({str(meta[field])[:40]!r}),"
+                                  f" expected {_expected(kind)}")
+    m = _NAME.match(sidecar.name)
+    if step < 0 or (m and int(m.group(1)) != step):
+        raise CheckpointError(f"{sidecar}: field 'step' is {step}, but the file is the checkpoint of step "
+                              f"{int(m.group(1)) if m else '?'}: a renamed or edited sidecar (resuming would restart "
+                              "at the wrong step and rewrite metrics.jsonl)")
+    if "config" in meta:
+        from driveworld.config import ConfigError, from_yaml  # driveworld.config imports the models
+
+        try:
+            from_yaml(meta["config"])
+        except (ConfigError, ValueError, TypeError) as err:
+            raise CheckpointError(f"{sidecar}: field 'config' is not a run config ({_one_line(err)})") from None
+    return meta
+
+
+def _one_line(err: BaseException) -> str:
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip()) or type(err).__name__
+
+
+def check_state(ckpt: Checkpoint) -> None:
+    """CheckpointError unless the checkpoint's state file holds what a resume restores (``RESUME_STATE``)."""
+    path = ckpt.path.with_name(ckpt.path.name.replace(".safetensors", ".state.pt"))
+    for field, kind in RESUME_STATE.items():
+        if field not in ckpt.state:
+            raise CheckpointError(f"{path}: the training state lacks '{field}' (expected {', '.join(RESUME_STATE)})")
+        if not _typed(ckpt.state[field], kind):
+            raise CheckpointError(f"{path}: '{field}' of the training state is a {_kind(ckpt.state[field])}, "
+                                  f"expected {_expected(kind)}")
+    absent = [k for k in RNG_KEYS if k not in ckpt.state["rng"]]
+    if absent:
+        raise CheckpointError(f"{path}: 'rng' of the training state lacks {absent} (expected {list(RNG_KEYS)})")
+
+
+def check_weights(ckpt: Checkpoint, own: dict[str, torch.Tensor], what: str = "this model",
+                  ignore: tuple[str, ...] = ()) -> None:
+    """CheckpointError unless the checkpoint's weights are ``own`` (a model's state dict) by name, shape and
+    dtype kind: none missing, none extra (but those starting with ``ignore``), none of another shape."""
+    weights = {k: v for k, v in ckpt.weights.items() if not k.startswith(ignore)} if ignore else ckpt.weights
+    missing = sorted(set(own) - set(weights))
+    extra = sorted(set(weights) - set(own))
+    wrong = [f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}" for k, v in weights.items()
+             if k in own and v.shape != own[k].shape]
+    kinds = [f"{k} {str(v.dtype).removeprefix('torch.')}" for k, v in weights.items()
+             if k in own and v.is_floating_point() != own[k].is_floating_point()]
+    if missing or extra or wrong or kinds:
+        parts = [f"{len(v)} {n} (e.g. {v[:3]})" for n, v in (("missing", missing), ("unexpected", extra),
+                                                               ("of another shape", wrong), ("of another dtype", kinds))
+                 if v]
+        raise CheckpointError(f"{ckpt.path}: the weights do not fit {what}: {', '.join(parts)}")
+
+
+def load_checkpoint(path: str | Path, require: tuple[str, ...] = ()) -> Checkpoint:
     """Load a checkpoint from its .safetensors / .json path, its ``checkpoints/`` directory or its run
-    directory (the latest complete checkpoint)."""
+    directory (the latest complete checkpoint). The sidecar is checked by ``read_sidecar`` (``require``: the
+    fields the caller needs), the weights must be tensors, the state a dict; what a use needs of them is checked
+    by ``check_weights`` / ``check_state``."""
     path = Path(path)
     if path.is_dir():
         found = find_latest(path)
@@ -249,14 +347,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     sidecar = stem.with_suffix(".json")
     if not sidecar.exists():
         raise CheckpointError(f"{path}: no sidecar {sidecar.name}; the checkpoint is incomplete")
-    try:
-        meta = json.loads(sidecar.read_text())
-        step = int(meta["step"])
-    except (OSError, ValueError, TypeError, KeyError) as err:  # JSONDecodeError is a ValueError
-        raise CheckpointError(f"{sidecar}: not a checkpoint sidecar (expected a JSON object with an integer "
-                              f"'step'; {type(err).__name__}: {err})") from None
+    meta = read_sidecar(sidecar, require)
     weights = load_weights(stem.with_suffix(".safetensors"))
     state = safe_torch_load(stem.with_suffix(".state.pt"))
     if not isinstance(state, dict):
-        raise CheckpointError(f"{stem}.state.pt: expected a dict of training state")
-    return Checkpoint(step, weights, state, meta, stem.with_suffix(".safetensors"))
+        raise CheckpointError(f"{stem}.state.pt: expected a dict of training state, got {_kind(state)}")
+    return Checkpoint(meta["step"], weights, state, meta, stem.with_suffix(".safetensors"))

@@ -29,7 +29,15 @@ from torchvision.models.resnet import BasicBlock, Bottleneck
 
 from driveworld.config import RunConfig, config_hash, diff_keys, from_yaml, to_yaml
 from driveworld.train import rng
-from driveworld.train.checkpoint import CheckpointError, find_latest, load_checkpoint, save_checkpoint
+from driveworld.train.checkpoint import (
+    RESUME_SIDECAR,
+    CheckpointError,
+    check_state,
+    check_weights,
+    find_latest,
+    load_checkpoint,
+    save_checkpoint,
+)
 from driveworld.train.distributed import DistEnv, any_across_ranks, barrier, mean_across_ranks, wrap
 from driveworld.train.logging import RunLogger
 from driveworld.train.numerics import autocast_factory, resolve_amp
@@ -139,14 +147,23 @@ def _check_steps(ckpt_path: Path, step: int, steps: int) -> None:
 
 def _restore(ckpt_path: Path, cfg: RunConfig, global_batch: int, model: nn.Module,
              optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler) -> tuple[int, int]:
-    """Load a checkpoint into the run; returns (step, skipped steps so far)."""
-    ckpt = load_checkpoint(ckpt_path)
+    """Load a checkpoint into the run; returns (step, skipped steps so far). Every file is checked before use
+    (``checkpoint.read_sidecar`` / ``check_weights`` / ``check_state``): a damaged one is a CheckpointError
+    naming the file and the field, never a KeyError or a shape error from torch."""
+    ckpt = load_checkpoint(ckpt_path, RESUME_SIDECAR)
     check_resumable(ckpt.path, ckpt.meta, cfg, global_batch)
+    check_weights(ckpt, model.state_dict(), "the model of the run's config")
+    check_state(ckpt)
+    state_file = ckpt.path.with_name(ckpt.path.name.replace(".safetensors", ".state.pt"))
     model.load_state_dict(ckpt.weights)
-    optimizer.load_state_dict(ckpt.state["optimizer"])
-    scheduler.load_state_dict(ckpt.state["scheduler"])
-    rng.restore(ckpt.state["rng"], getattr(model, "frame_generator", None))
-    return ckpt.step, int(ckpt.state["skipped_steps"])
+    for field, restore in (("optimizer", optimizer.load_state_dict), ("scheduler", scheduler.load_state_dict),
+                           ("rng", lambda s: rng.restore(s, getattr(model, "frame_generator", None)))):
+        try:
+            restore(ckpt.state[field])
+        except (KeyError, ValueError, TypeError, RuntimeError, IndexError) as err:
+            raise CheckpointError(f"{state_file}: '{field}' of the training state does not fit this run "
+                                  f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
+    return ckpt.step, ckpt.state["skipped_steps"]
 
 
 def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]], dict], cfg: RunConfig,

@@ -10,15 +10,14 @@ resolved ``config.yaml``: a refused ``--resume --set train.lr=...`` leaves the r
 from __future__ import annotations
 
 import fcntl
-import json
 import os
 import time
 from pathlib import Path
 
 import torch.distributed as dist
 
-from driveworld.config import RunConfig, apply_overrides, to_yaml
-from driveworld.train.checkpoint import CheckpointError, atomic_write, find_latest
+from driveworld.config import RunConfig, apply_overrides, from_yaml, to_yaml
+from driveworld.train.checkpoint import RESUME_SIDECAR, atomic_write, find_latest, read_sidecar
 from driveworld.train.loop import check_resumable
 
 LOCK = ".lock"
@@ -78,32 +77,27 @@ def release_run_dir(out_dir: Path) -> None:
 
 
 def _sidecar(weights: Path) -> dict:
-    sidecar = weights.with_name(weights.name.split(".")[0]).with_suffix(".json")
-    try:
-        meta = json.loads(sidecar.read_text())
-        if not isinstance(meta, dict) or not {"step", "config", "global_batch"} <= set(meta):
-            raise ValueError(f"keys {sorted(meta) if isinstance(meta, dict) else type(meta).__name__}")
-        int(meta["step"])
-    except (OSError, ValueError, TypeError, KeyError) as err:  # JSONDecodeError is a ValueError
-        raise CheckpointError(f"{sidecar}: not a checkpoint sidecar (expected a JSON object with an integer "
-                              f"'step', 'config' and 'global_batch'; {type(err).__name__}: {err})") from None
-    return meta
+    return read_sidecar(weights.with_name(weights.name.split(".")[0]).with_suffix(".json"), RESUME_SIDECAR)
 
 
-def _as_trained(cfg: RunConfig) -> RunConfig:
-    # finetune replaces a run directory as downstream.init by its latest checkpoint before training, and the
-    # checkpoint's config records that path: compare like with like.
+def _as_recorded(cfg: RunConfig, meta: dict) -> RunConfig:
+    """``cfg`` with ``downstream.init`` as the checkpoint (sidecar ``meta``) recorded it, where that is the same
+    initialisation: a checkpoint file inside the run directory ``cfg`` names (fine-tuning runs recorded the
+    resolved file of ``--init RUN_DIR`` before resumes stopped reading it). Anything else is compared as given."""
     init = cfg.downstream.init
-    if init != "scratch" and Path(init).is_dir():
-        found = find_latest(Path(init))
-        if found is not None:
-            return apply_overrides(cfg, [f"downstream.init={found}"])
+    if init == "scratch":
+        return cfg
+    recorded = from_yaml(meta["config"]).downstream.init
+    run = Path(init).resolve()
+    if recorded not in (init, "scratch") and Path(recorded).resolve().parent in (run, run / "checkpoints"):
+        return apply_overrides(cfg, [f"downstream.init={recorded}"])
     return cfg
 
 
-def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> None:
+def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> RunConfig:
     """Lock the run directory (rank 0), refuse to train over an existing run unless resuming, refuse a resume
-    the latest checkpoint cannot continue; only then rank 0 writes the resolved config.yaml."""
+    the latest checkpoint cannot continue; only then rank 0 writes the resolved config.yaml. Returns ``cfg`` as
+    the run's checkpoints record it (``_as_recorded``), the config to train with."""
     out_dir = Path(out_dir)
     if is_main:
         lock_run_dir(out_dir)
@@ -111,9 +105,12 @@ def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> 
     if not resume and latest is not None:
         raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
                               f"or choose another --out")
+    trained = cfg
     if latest is not None:
         world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-        check_resumable(latest, _sidecar(latest), _as_trained(cfg),
-                        cfg.data.batch_size * cfg.train.grad_accum * world_size)
+        meta = _sidecar(latest)
+        trained = _as_recorded(cfg, meta)
+        check_resumable(latest, meta, trained, cfg.data.batch_size * cfg.train.grad_accum * world_size)
     if is_main:
         atomic_write(out_dir / "config.yaml", to_yaml(cfg).encode())
+    return trained

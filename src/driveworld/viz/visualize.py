@@ -36,7 +36,7 @@ from driveworld.data.collate import collate_clips
 from driveworld.finetune import load_config_text
 from driveworld.models.downstream import DownstreamModel, build_downstream
 from driveworld.pretrain import build_model, default_dataset_factory
-from driveworld.train.checkpoint import CheckpointError, load_checkpoint
+from driveworld.train.checkpoint import CheckpointError, check_weights, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -75,11 +75,10 @@ def load_detector(path: str | Path, like: RunConfig) -> tuple[DownstreamModel, P
             raise ConfigError(f"--detections {path}: its model.{name} is {ours}, the visualised run's is {theirs}")
     model = build_downstream(cfg.model, cfg.downstream)
     model.heads["detection"].score_threshold = 0.0  # ``predicted_boxes`` applies the caller's threshold
-    missing, unexpected = model.load_state_dict(loaded.weights, strict=False)
-    unexpected = [k for k in unexpected if not k.startswith("heads.")]
-    if missing or unexpected:
-        raise CheckpointError(f"{loaded.path} does not fit its configuration's detector: {len(missing)} missing "
-                              f"keys (e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})")
+    others = tuple({".".join(k.split(".")[:2]) + "." for k in loaded.weights if k.startswith("heads.")}
+                   - {"heads.detection."})  # the run's other heads are not built
+    check_weights(loaded, model.state_dict(), "its configuration's detector", ignore=others)
+    model.load_state_dict(loaded.weights, strict=False)
     return model.eval(), loaded.path.parent.parent
 
 
@@ -145,6 +144,7 @@ def visualize(ckpt: str | Path, data: str | None, scene: str | None, out: str | 
     if data is not None:
         cfg = apply_overrides(cfg, [f"data.root={data}"])
     model = build_model(cfg)
+    check_weights(loaded, model.state_dict(), "the pre-training model of its configuration")
     model.load_state_dict(loaded.weights)
     model.eval()
     detector = load_detector(detections, cfg) if detections is not None else None
