@@ -300,18 +300,26 @@ def _one_line(err: BaseException) -> str:
     return "; ".join(line.strip() for line in str(err).splitlines() if line.strip()) or type(err).__name__
 
 
-def check_state(ckpt: Checkpoint) -> None:
-    """CheckpointError unless the checkpoint's state file holds what a resume restores (``RESUME_STATE``)."""
-    path = ckpt.path.with_name(ckpt.path.name.replace(".safetensors", ".state.pt"))
+def state_path(weights: Path) -> Path:
+    """The state file of the checkpoint whose weights are ``weights``."""
+    return weights.with_name(weights.name.split(".")[0] + ".state.pt")
+
+
+def check_state(path: Path, state: object) -> dict:
+    """``state`` (read from the state file ``path``) if it holds what a resume restores (``RESUME_STATE``);
+    CheckpointError naming the file and the field otherwise."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: expected a dict of training state, got {_kind(state)}")
     for field, kind in RESUME_STATE.items():
-        if field not in ckpt.state:
+        if field not in state:
             raise CheckpointError(f"{path}: the training state lacks '{field}' (expected {', '.join(RESUME_STATE)})")
-        if not _typed(ckpt.state[field], kind):
-            raise CheckpointError(f"{path}: '{field}' of the training state is a {_kind(ckpt.state[field])}, "
+        if not _typed(state[field], kind):
+            raise CheckpointError(f"{path}: '{field}' of the training state is a {_kind(state[field])}, "
                                   f"expected {_expected(kind)}")
-    absent = [k for k in RNG_KEYS if k not in ckpt.state["rng"]]
+    absent = [k for k in RNG_KEYS if k not in state["rng"]]
     if absent:
         raise CheckpointError(f"{path}: 'rng' of the training state lacks {absent} (expected {list(RNG_KEYS)})")
+    return state
 
 
 def check_weights(ckpt: Checkpoint, own: dict[str, torch.Tensor], what: str = "this model",

@@ -27,7 +27,7 @@ from torch.utils.checkpoint import checkpoint
 from torch.utils.data import DataLoader, Dataset
 from torchvision.models.resnet import BasicBlock, Bottleneck
 
-from driveworld.config import RunConfig, config_hash, diff_keys, from_yaml, to_yaml
+from driveworld.config import ConfigError, RunConfig, config_hash, diff_keys, from_yaml, to_yaml
 from driveworld.train import rng
 from driveworld.train.checkpoint import (
     RESUME_SIDECAR,
@@ -37,8 +37,9 @@ from driveworld.train.checkpoint import (
     find_latest,
     load_checkpoint,
     save_checkpoint,
+    state_path,
 )
-from driveworld.train.distributed import DistEnv, any_across_ranks, barrier, mean_across_ranks, wrap
+from driveworld.train.distributed import DistEnv, any_across_ranks, barrier, mean_across_ranks, pick_device, wrap
 from driveworld.train.logging import RunLogger
 from driveworld.train.numerics import autocast_factory, resolve_amp
 from driveworld.train.optim import build_optimizer, build_scheduler
@@ -106,6 +107,28 @@ def checkpoint_backbone_blocks(model: nn.Module) -> int:
     return len(blocks)
 
 
+def check_compile(cfg: RunConfig) -> None:
+    """ConfigError for ``train.compile=true`` on a CPU device (``train.device`` cpu, or auto without CUDA).
+
+    On CPU, inductor compiles the model for minutes (every new shape again) and the compiled cpu-preset step is
+    slower than eager (docs/benchmarks.md, "torch.compile"), so a run asking for it is refused before anything
+    is written. Called by ``rundir.open_run_dir`` and ``train``."""
+    if cfg.train.compile and pick_device(cfg.train.device).type == "cpu":
+        raise ConfigError("train.compile=true: torch.compile is for CUDA runs; on CPU compiling the model takes "
+                          "minutes and the compiled step is slower than eager (docs/benchmarks.md): leave "
+                          "train.compile=false on CPU")
+
+
+def ready_for_compile(model: nn.Module) -> None:
+    """Fill every Task Prompt's text embeddings eagerly (``TaskPrompt.text_embeddings``: the frozen
+    all-MiniLM-L6-v2 encoder runs once, on first use) so that ``torch.compile``'s dynamo, which cannot trace
+    the SentenceTransformer, never reaches it inside the compiled forward. The values are those the first
+    forward pass would compute; a resumed run has them from its checkpoint already."""
+    for module in model.modules():
+        if callable(getattr(module, "text_embeddings", None)):
+            module.text_embeddings()
+
+
 def _ignore_stop_signals(worker_id: int) -> None:
     # A Ctrl-C or a scheduler's SIGTERM reaches the whole process group: data workers must not die of it
     # before the main process has finished its step and saved (they exit with it anyway).
@@ -153,8 +176,8 @@ def _restore(ckpt_path: Path, cfg: RunConfig, global_batch: int, model: nn.Modul
     ckpt = load_checkpoint(ckpt_path, RESUME_SIDECAR)
     check_resumable(ckpt.path, ckpt.meta, cfg, global_batch)
     check_weights(ckpt, model.state_dict(), "the model of the run's config")
-    check_state(ckpt)
-    state_file = ckpt.path.with_name(ckpt.path.name.replace(".safetensors", ".state.pt"))
+    state_file = state_path(ckpt.path)
+    check_state(state_file, ckpt.state)
     model.load_state_dict(ckpt.weights)
     for field, restore in (("optimizer", optimizer.load_state_dict), ("scheduler", scheduler.load_state_dict),
                            ("rng", lambda s: rng.restore(s, getattr(model, "frame_generator", None)))):
@@ -197,6 +220,8 @@ def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]],
         _check_steps(latest, start, t.steps)
     model = wrap(raw, env)
     if t.compile:
+        check_compile(cfg)
+        ready_for_compile(raw)
         model = torch.compile(model)
     model.train()
 

@@ -17,8 +17,16 @@ from pathlib import Path
 import torch.distributed as dist
 
 from driveworld.config import RunConfig, apply_overrides, from_yaml, to_yaml
-from driveworld.train.checkpoint import RESUME_SIDECAR, atomic_write, find_latest, read_sidecar
-from driveworld.train.loop import check_resumable
+from driveworld.train.checkpoint import (
+    RESUME_SIDECAR,
+    atomic_write,
+    check_state,
+    find_latest,
+    read_sidecar,
+    safe_torch_load,
+    state_path,
+)
+from driveworld.train.loop import check_compile, check_resumable
 
 LOCK = ".lock"
 # Resolved lock path -> the descriptor holding its flock. The lock lives as long as the process (the kernel drops
@@ -99,6 +107,7 @@ def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> 
     the latest checkpoint cannot continue; only then rank 0 writes the resolved config.yaml. Returns ``cfg`` as
     the run's checkpoints record it (``_as_recorded``), the config to train with."""
     out_dir = Path(out_dir)
+    check_compile(cfg)
     if is_main:
         lock_run_dir(out_dir)
     latest = find_latest(out_dir / "checkpoints")
@@ -109,6 +118,7 @@ def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> 
     if latest is not None:
         world_size = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
         meta = _sidecar(latest)
+        check_state(state_path(latest), safe_torch_load(state_path(latest)))  # before config.yaml is rewritten
         trained = _as_recorded(cfg, meta)
         check_resumable(latest, meta, trained, cfg.data.batch_size * cfg.train.grad_accum * world_size)
     if is_main:
