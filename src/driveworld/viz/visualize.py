@@ -195,6 +195,9 @@ def visualize(ckpt: str | Path, data: str | None, scene: str | None, out: str | 
         if (run_dir / "metrics.jsonl").is_file():
             series = read_curves(run_dir / "metrics.jsonl")
             names = sorted((k for k in series if k not in _NOT_CURVES), key=lambda k: (k != "loss", k))
+            if not series:  # a damaged or emptied log: the other figures stand without its curves
+                log.warning("%s holds no numeric metrics: %s not drawn", run_dir / "metrics.jsonl", name)
+                continue
             written.append(training_curves(run_dir / "metrics.jsonl", out / name, keys=names or None))
     return written
 
