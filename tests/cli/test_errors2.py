@@ -150,7 +150,7 @@ def test_evaluate_refuses_an_unknown_split(world, run, capsys):
     assert not (out / "eval.json").exists() or json.loads((out / "eval.json").read_text()).get("split") != "foo"
     # a known split gets past the check (this pre-training checkpoint is then refused as not a fine-tuned model)
     assert main(["evaluate", str(out), "--split", "val"]) == 2
-    assert "is not a fine-tuned downstream model" in _one_error(capsys)
+    assert "the weights do not fit a fine-tuned downstream model" in _one_error(capsys)  # row 51
 
 
 def _edit_table(root: Path, name: str, edit) -> None:
