@@ -9,7 +9,8 @@
     driveworld demo --out runs/demo
 
 Exit code 0 on success; a user error prints a one-line reason on stderr and exits with 2, an unexpected error
-one line and 1 (``driveworld --debug ...`` shows its traceback), Ctrl-C 130.
+one line and 1 (``driveworld --debug ...`` shows its traceback), Ctrl-C 130, SIGTERM 143; temporaries a killed
+command left beside its output are removed by the next one, which says so in one line (``driveworld.files``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import contextlib
 import dataclasses
 import errno
 import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -29,6 +32,7 @@ from tqdm import tqdm
 from driveworld.commands import UserError, fail, one_line, parse_size
 from driveworld.config import SEED_LIMIT
 from driveworld.data import DataError
+from driveworld.files import report_sweep
 from driveworld.sim.world import VAL_LOCATIONS, WORLD_PRESETS, generate_world, val_scenes, write_world_file
 
 
@@ -103,6 +107,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         _check_sim_out(out)
     if out is not None and out.exists() and any(out.iterdir()) and not args.overwrite:
         raise UserError(f"{out} exists and is not empty; pass --overwrite to replace it")
+    for folder in {p.parent for p in (out, Path(args.preview) if args.preview else None) if p is not None}:
+        report_sweep(folder, "sim")  # what a killed sim (or another writer) left behind
     export: NuScenesStream | OpenSceneStream | None = None
     if out is not None and args.format == "nuscenes":
         try:
@@ -128,8 +134,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
             n_frames += len(scene.frames)
             del scene  # before generate_world simulates the next one
             bar.update(1)
-    if out is not None:  # how the scenes were generated: `driveworld drive` rebuilds them from it
-        write_world_file(out, cfg, args.scenes, args.seed)
+        if export is not None:  # how the scenes were generated (`driveworld drive` rebuilds them from it),
+            assert export.root is not None  # written into the root before it is renamed into place
+            write_world_file(export.root, cfg, args.scenes, args.seed)
     if out is not None and args.format == "nuscenes":
         print(f"nuScenes-format root written to {out} (version folder: {args.version})")
     elif out is not None:
@@ -291,6 +298,30 @@ def _user_errors() -> tuple[type[BaseException], ...]:
             NotADirectoryError, IsADirectoryError, PermissionError)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is so that the writers' cleanup (temporaries removed, the old file kept)
+    runs as for Ctrl-C. A KeyboardInterrupt, so that every handler of Ctrl-C treats it alike."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM during the cleanup ends the process at once
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """While a command runs in the main thread, SIGTERM raises :class:`Terminated` (exit 143) instead of ending
+    the process where it stands, which left temporaries behind."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit 0 on success; 2 with one line for bad input (our error types, a missing or
     unwritable path, a full disk); 1 with one line for a diverged run or an unexpected error (``--debug`` shows
@@ -306,12 +337,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_numbers(args)
         _set_threads(args.threads)
-        return args.func(args)
-    except KeyboardInterrupt:
+        with _sigterm_raises():
+            return args.func(args)
+    except KeyboardInterrupt as err:
         if args.debug:
             raise
-        print(f"driveworld {args.command}: interrupted", file=sys.stderr)
-        return 130
+        terminated = isinstance(err, Terminated)
+        print(f"driveworld {args.command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     except Exception as err:
         if args.debug:
             raise

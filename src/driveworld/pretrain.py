@@ -38,6 +38,7 @@ from driveworld.config import (
 from driveworld.data import DataError
 from driveworld.data.collate import collate_clips
 from driveworld.eval.occupancy3d import OccupancyMetrics
+from driveworld.files import atomic_write_all, report_sweep
 from driveworld.models import weights as weights_io
 from driveworld.models.build import build_occ_pretrain_model, build_world_model
 from driveworld.models.losses import enet_class_weights, pretrain_loss, world_model_loss
@@ -46,8 +47,8 @@ from driveworld.models.world_model import DriveWorld
 from driveworld.train import rng
 from driveworld.train.checkpoint import (
     CheckpointError,
-    atomic_write,
     atomic_write_json,
+    finite_json,
     git_hash,
     load_checkpoint,
     load_weights,
@@ -339,8 +340,13 @@ def export_encoder(ckpt: str | Path, out: str | Path, fmt: str = "safetensors", 
             raise CheckpointError(f"{src}: {err}") from None
         log.info("export-encoder: %d backbone tensors as %s; %s", len(backbone), fmt, note)
         sidecar |= {"tensors": len(state["state_dict"] if fmt == "mmdet" else state), "note": note}
-    atomic_write(out, data)
-    atomic_write_json(out.with_suffix(".json"), sidecar)
+    report_sweep(out.parent, "export-encoder")
+    sidecar_text = json.dumps(finite_json(sidecar), indent=2, sort_keys=True, allow_nan=False) + "\n"
+    try:  # both files or neither: an encoder beside an old sidecar would describe another export
+        atomic_write_all({out: data, out.with_suffix(".json"): sidecar_text.encode()})
+    except OSError as err:
+        raise OSError(err.errno, f"{out}: export-encoder failed writing it ({err.strerror}); {out} and its "
+                                 f"sidecar are as they were") from err
     return sidecar
 
 

@@ -212,12 +212,15 @@ def test_openscene_frame_without_a_camera_is_refused(world, tmp_path):
 
 
 def test_camera_images_of_different_sizes_need_image_size(world, tmp_path):
-    root = world.copy_root(tmp_path / "root")
-    image = root / ClipIndex.load(world.nus_index).samples[0]["cams"][1]
+    # OpenScene's meta data record no image size (a nuScenes index does: an image of another size than
+    # sample_data.json says is refused, tests/data/test_bad_inputs2.py), so only the clip's stacking notices.
+    root = world.copy_root(tmp_path / "root", world.os_root)
+    image = root / ClipIndex.load(world.os_index).samples[0]["cams"][1]
     Image.new("RGB", (88, 32)).save(image)
+    kw = {"T": T, "L": L, "occ_size": (25, 25, 2), "flow": False}
     with pytest.raises(DataError, match=r"camera images differ in size; pass image_size=\(H, W\)"):
-        _dataset(world, root)[0]
-    assert _dataset(world, root, image_size=(32, 88))[0]  # resized: fine
+        ClipDataset(world.os_index, dataroot=root, **kw)[0]
+    assert ClipDataset(world.os_index, dataroot=root, image_size=(32, 88), **kw)[0]  # resized: fine
 
 
 # ----------------------------------------------------------------------------------------------- scenes

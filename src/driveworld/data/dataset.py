@@ -67,6 +67,16 @@ _MEAN = np.array(keys.IMAGE_MEAN, dtype=np.float32)
 _STD = np.array(keys.IMAGE_STD, dtype=np.float32)
 
 
+def _check_size(image: Image.Image, expected: list[int] | None, path: Path, channel: str, token: str) -> None:
+    """DataError where an image is not of the size its table records (``sizes`` of the index): its intrinsics
+    are for that size, and scaled to another one (another aspect above all) they would be silently wrong."""
+    if expected is not None and tuple(image.size) != tuple(expected):
+        (w, h), (ew, eh) = image.size, expected
+        raise DataError(f"{path}: image is {w}x{h} (width x height), but the tables record {ew}x{eh} for it "
+                        f"({channel} of sample {token}; sample_data.json width / height), the size its "
+                        "camera_intrinsic is for; re-export the image at that size or fix the table")
+
+
 class ClipDataset(Dataset):
     """Clips from a ``driveworld prepare`` index (see the module docstring for the keys and the errors).
 
@@ -251,6 +261,8 @@ class ClipDataset(Dataset):
             row_img, row_k, row_e = [], [], []
             for aug, c, channel in zip(augs, self._columns, self.cameras, strict=True):
                 image = self._read_image(self.root / sample["cams"][c], channel, sample["token"])
+                _check_size(image, (sample.get("sizes") or [None] * (c + 1))[c], self.root / sample["cams"][c],
+                            channel, sample["token"])
                 size = self.image_size or (image.size[1], image.size[0])
                 pixels, k, e = apply(image, a["intrinsics"][f, c], a["cam2ego"][f, c], size, aug)
                 row_img.append(((pixels - _MEAN) / _STD).transpose(2, 0, 1))

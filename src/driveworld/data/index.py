@@ -14,7 +14,8 @@ steering action into motion), ``detection_classes``, ``attribute_names`` (what
 "path"} or null}, ``scenes`` [{name, location, split, start, stop, commands}] (samples ``start:stop`` in time
 order, ``commands`` says where the driving commands came from), ``samples`` [{token, cams (N paths), occ, flow
 (path or null), problems, image_problems (lists of str: what is wrong with the sample / with its camera
-images)}].
+images), optionally ``sizes`` (N x [width, height] or null: each image's size as the source's tables record it,
+the size its intrinsics are for; the loader refuses an image of another size)}].
 
 Arrays (S samples, B boxes in all, N cameras):
 
@@ -47,9 +48,10 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import os
-import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,14 +59,15 @@ import numpy as np
 
 from driveworld.core import GRIDS, NUSCENES_VEHICLE, Vehicle, VoxelGrid
 from driveworld.data import DataError
-from driveworld.files import umask
+from driveworld.data.index_schema import META_MEMBER, check_meta
+from driveworld.files import fsync_dir, temp_sibling
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMAS = (1, 2)
 OCC_NONE = "none"  # --occ none: an index without occupancy labels (fine-tuning, not pre-training)
 OCC_KINDS = (*sorted(GRIDS), OCC_NONE)
-META_MEMBER = "index.json"
-META_KEYS = ("dataroot", "occ", "occ_grid", "cameras", "scenes", "samples")
 RIGID_TOL = 1e-3  # max deviation of R^T R from I, of det R from 1 and of the last row from (0, 0, 0, 1)
 ARRAYS: dict[str, tuple[str, int]] = {  # name -> (dtype, ndim)
     "timestamps": ("int64", 1),
@@ -115,15 +118,14 @@ def is_index_file(path: Path) -> bool:
 
 def write_index(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
     """Write ``meta`` (JSON-able) and ``arrays`` (exactly :data:`ARRAYS`) atomically to ``path``, with the
-    permissions of a file the user creates (0o666 less the umask; mkstemp alone would make it 0o600)."""
+    permissions of a file the user creates (0o666 less the umask)."""
     path = Path(path)
     if set(arrays) != set(ARRAYS):
         raise ValueError(f"index arrays {sorted(arrays)} != {sorted(ARRAYS)}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temp_sibling(path)  # swept by the next run if this one is killed; open() applies the umask
     try:
-        os.fchmod(fd, 0o666 & ~umask())
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "xb") as f:
             with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED) as zf:
                 zf.writestr(META_MEMBER, json.dumps({**meta, "schema_version": SCHEMA_VERSION}, indent=1,
                                                     sort_keys=True, allow_nan=False))
@@ -135,9 +137,13 @@ def write_index(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno is not None:  # a full disk, a quota: say what stands
+            raise OSError(err.errno, f"{path}: writing the index failed ({err.strerror}); the temporary was "
+                                     f"removed and {path} is as it was") from err
         raise
+    fsync_dir(path.parent)
     return path
 
 
@@ -159,6 +165,30 @@ def inside_root(path: str, where: str, beside: Path | None = None) -> str:
         raise DataError(f"{where}: path {path!r} leads outside the dataset root (absolute or through '..'); paths "
                         "from the tables are relative to the root")
     return path
+
+
+def _read_member(zf: zipfile.ZipFile, name: str, dtype: str, ndim: int, path: Path) -> np.ndarray:
+    """Array ``name`` of an index, checked against its (dtype, ndim) and against the member's size before numpy
+    allocates what a damaged header declares."""
+    size = zf.getinfo(f"{name}.npy").file_size
+    with zf.open(f"{name}.npy") as f:
+        major, _ = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, fortran, found = read_header(f)
+        if found != np.dtype(dtype) or len(shape) != ndim:
+            raise DataError(f"{path}: array {name} is {found} with {len(shape)} dims, expected {dtype} with {ndim}")
+        count = int(np.prod(shape, dtype=object))
+        if count * found.itemsize != size - f.tell():
+            raise DataError(f"{path}: array {name} declares shape {shape} ({count * found.itemsize} bytes), but its "
+                            f"member holds {size - f.tell()}: truncated or corrupt")
+    with zf.open(f"{name}.npy") as f:
+        return np.lib.format.read_array(f, allow_pickle=False)
+
+
+def _is_root(root: Path, meta: dict) -> bool:
+    """Whether ``root`` holds the dataset an index describes: its version folder (nuScenes) or meta_datas/."""
+    marker = "meta_datas" if meta.get("format") == "openscene" else str(meta.get("version") or "")
+    return bool(marker) and (root / marker).is_dir()
 
 
 @dataclass
@@ -183,18 +213,17 @@ class ClipIndex:
                     raise DataError(f"{path}: index schema version {version!r}, this driveworld reads versions "
                                     f"{list(READABLE_SCHEMAS)}: rebuild it with `driveworld prepare`")
                 arrays = {}
+                members = set(zf.namelist())
                 for name, (dtype, ndim) in ARRAYS.items():
                     if version == 1 and name in BOX_EXTRAS:
                         continue
-                    with zf.open(f"{name}.npy") as f:
-                        array = np.lib.format.read_array(f, allow_pickle=False)
-                    if array.dtype != np.dtype(dtype) or array.ndim != ndim:
-                        raise DataError(f"{path}: array {name} is {array.dtype} with {array.ndim} dims, expected "
-                                        f"{dtype} with {ndim}")
-                    arrays[name] = array
+                    if f"{name}.npy" not in members:
+                        raise DataError(f"{path}: array {name} is missing (no member {name}.npy), expected {dtype} "
+                                        f"with {ndim} dims: rebuild the index with `driveworld prepare`")
+                    arrays[name] = _read_member(zf, name, dtype, ndim, path)
         except FileNotFoundError:
             raise DataError(f"{path}: index file not found (build one with `driveworld prepare`)") from None
-        except (zipfile.BadZipFile, KeyError, EOFError, OSError, ValueError) as err:
+        except (zipfile.BadZipFile, zlib.error, KeyError, EOFError, OSError, ValueError) as err:
             if isinstance(err, DataError):
                 raise
             raise DataError(f"{path}: not a driveworld index or truncated ({type(err).__name__}: {err})") from None
@@ -203,13 +232,34 @@ class ClipIndex:
                 arrays[name] = np.full(len(arrays["box_labels"]), -1, dtype=np.int64)
             meta.setdefault("attribute_names", [])
         index = cls(path, meta, arrays)
+        index._check_meta()
         index._check()
+        index._locate_root()
         return index
 
+    def _check_meta(self) -> None:
+        check_meta(self.path, self.meta, self.arrays)
+
+    def _locate_root(self) -> None:
+        """The dataset root to read: an index that ``prepare`` wrote inside its root records the way there
+        (``dataroot_from_index``), so an index copied or moved with its root reads the copy, not the root it was
+        built from; an index outside its root reads the absolute ``dataroot``."""
+        rel, built = self.meta.get("dataroot_from_index"), Path(self.meta["dataroot"])
+        if rel is None:
+            return
+        here = (self.path.resolve().parent / rel).resolve()
+        if here == built:
+            return
+        if _is_root(here, self.meta):
+            log.info("%s was moved or copied with its dataset: reading %s (it was built from %s)", self.path, here,
+                     built)
+            self.meta["dataroot_built"], self.meta["dataroot"] = str(built), str(here)
+        elif not _is_root(built, self.meta):
+            raise DataError(f"{self.path}: no dataset root at {here} (where the index lay inside its root, "
+                            f"{rel!r} from it) nor at {built} (where it was built); copy the index together with "
+                            "its root, or rebuild it with `driveworld prepare`")
+
     def _check(self) -> None:
-        missing = [k for k in META_KEYS if k not in self.meta]
-        if missing:
-            raise DataError(f"{self.path}: {META_MEMBER} lacks {missing}, expected the keys {list(META_KEYS)}")
         if self.meta["occ"] not in OCC_KINDS:
             raise DataError(f"{self.path}: occ {self.meta['occ']!r}, expected one of {list(OCC_KINDS)}")
         s, a = len(self.samples), self.arrays
@@ -243,6 +293,10 @@ class ClipIndex:
         if a["scene"].size and (a["scene"].min() < 0 or a["scene"].max() >= len(self.scenes)):
             raise DataError(f"{self.path}: array scene holds {int(a['scene'].min())}..{int(a['scene'].max())}, "
                             f"expected indices into the {len(self.scenes)} scenes")
+        for i, scene in enumerate(self.scenes):
+            if (a["scene"][scene["start"]:scene["stop"]] != i).any():
+                raise DataError(f"{self.path}: {META_MEMBER} scenes[{i}]: samples {scene['start']}:{scene['stop']} "
+                                f"are not the scene's rows (array scene disagrees)")
         names, attrs = self.meta.get("attribute_names", []), a["box_attributes"]
         if attrs.size and (attrs.min() < -1 or attrs.max() >= len(names)):
             raise DataError(f"{self.path}: array box_attributes holds {int(attrs.min())}..{int(attrs.max())}, "
@@ -326,6 +380,7 @@ class SampleRecord:
     num_lidar_pts: np.ndarray | None = None
     num_radar_pts: np.ndarray | None = None
     attributes: list[str] | None = None
+    image_sizes: list[list[int] | None] | None = None  # N x [width, height] the intrinsics are for, None: unknown
 
 
 @dataclass

@@ -194,6 +194,14 @@ def _attribute(nusc, ann: dict) -> str:
     return nusc.get("attribute", tokens[0])["name"] if tokens else ""
 
 
+def _image_size(sd: dict) -> list[int] | None:
+    """[width, height] of a camera image as sample_data.json records it (what its camera_intrinsic is for), or
+    None where the record does not say (0 or missing, as for non-image sample data)."""
+    w, h = sd.get("width"), sd.get("height")
+    ok = all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (w, h))
+    return [w, h] if ok else None
+
+
 def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> SampleRecord:
     from nuscenes.eval.detection.utils import category_to_detection_name
 
@@ -205,11 +213,12 @@ def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> Sample
     lidar = nusc.get("sample_data", sample["data"][LIDAR])
     ego2global = _pose(nusc.get("ego_pose", lidar["ego_pose_token"]))
     global2ego = np.linalg.inv(ego2global)
-    cams, intrinsics, cam2ego, camera_problems = [], [], [], []
+    cams, intrinsics, cam2ego, camera_problems, sizes = [], [], [], [], []
     for ch in CAMERAS:
         if ch not in sample["data"]:
             camera_problems.append(f"{where}: no {ch} sample_data")
             cams.append("")
+            sizes.append(None)
             intrinsics.append(np.full((3, 3), np.nan))
             cam2ego.append(np.full((4, 4), np.nan))
             continue
@@ -217,6 +226,7 @@ def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> Sample
         calib = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         cam_ego2global = _pose(nusc.get("ego_pose", sd["ego_pose_token"]))
         cams.append(inside_root(sd["filename"], f"sample_data.json record {sd['token']} ({ch} of {where})"))
+        sizes.append(_image_size(sd))
         k, problem = _intrinsic(calib, ch, where)
         camera_problems += [problem] if problem else []
         intrinsics.append(k)
@@ -245,7 +255,8 @@ def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> Sample
                         np.asarray(labels, dtype=np.int64), instances,
                         f"{folder}/labels.npz" if occ == "occ3d" else None, flow, camera_problems=camera_problems,
                         num_lidar_pts=np.asarray(lidar_pts, dtype=np.int64),
-                        num_radar_pts=np.asarray(radar_pts, dtype=np.int64), attributes=attributes)
+                        num_radar_pts=np.asarray(radar_pts, dtype=np.int64), attributes=attributes,
+                        image_sizes=sizes)
 
 
 def _keyframes(nusc, scene: dict, tables: Path) -> list[dict]:
@@ -291,7 +302,21 @@ def splits(root: Path, version: str) -> dict[str, str]:
         official = create_splits_scenes()
         names = ("mini_train", "mini_val") if "mini" in version else ("train", "val", "test")
         table = {name.removeprefix("mini_"): official[name] for name in names}
-    return {scene: split for split, members in table.items() for scene in members}
+    return invert_splits(table, path if path.is_file() else "nuscenes.utils.splits")
+
+
+def invert_splits(table: dict[str, list], where: Path | str) -> dict[str, str]:
+    """{split: [scene or log names]} -> {name: split}; DataError naming the scene and both splits where a name is
+    listed in two (a scene in train and val would be trained on and scored on). A name repeated within one
+    split is not an error."""
+    split_of: dict[str, str] = {}
+    for split, members in table.items():
+        for name in members:
+            name = str(name)
+            if split_of.setdefault(name, split) != split:
+                raise DataError(f"{where}: scene {name!r} is listed in split {split_of[name]!r} and in split "
+                                f"{split!r}; a scene belongs to one split (otherwise it is trained on and scored on)")
+    return split_of
 
 
 def read_nuscenes_root(root: Path, version: str, occ: str) -> list[SceneSamples]:

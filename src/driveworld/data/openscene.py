@@ -43,6 +43,7 @@ from driveworld.core import NUPLAN_VEHICLE, Vehicle
 from driveworld.data import DataError
 from driveworld.data.actions import steering_from_yaw_rate
 from driveworld.data.index import SampleRecord, SceneSamples
+from driveworld.data.nuscenes_root import invert_splits
 from driveworld.data.openscene_pickle import RestrictedUnpickler, UnsafePickleError, restricted_load
 
 __all__ = ["BOX_CLASS", "CAMERA_SETS", "NUPLAN_CAMERAS", "NUSCENES_LIKE_CAMERAS", "RestrictedUnpickler",
@@ -216,7 +217,7 @@ def _split_table(root: Path) -> dict[str, str]:
     if not isinstance(table, dict) or not all(isinstance(v, list) for v in table.values()):
         raise DataError(f"{path}: expected an object of split name -> list of OpenScene log or scene names, e.g. "
                         '{"train": ["2021.05.12.22.00.38_veh-35_01008_01518"], "val": []}')
-    return {str(name): split for split, members in table.items() for name in members}
+    return invert_splits(table, path)
 
 
 def read_openscene_root(root: Path, cameras: Sequence[str] = NUPLAN_CAMERAS, vehicle: Vehicle = NUPLAN_VEHICLE
@@ -229,6 +230,7 @@ def read_openscene_root(root: Path, cameras: Sequence[str] = NUPLAN_CAMERAS, veh
         raise DataError(f"{root}: no OpenScene meta data (expected meta_datas/<split>/<log>.pkl)")
     splits = _split_table(root)
     scenes: list[SceneSamples] = []
+    seen: dict[str, Path] = {}  # scene name -> the pickle it came from
     for path in pickles:
         frames = restricted_load(path)
         if not isinstance(frames, list) or not all(isinstance(f, dict) for f in frames):
@@ -240,6 +242,9 @@ def read_openscene_root(root: Path, cameras: Sequence[str] = NUPLAN_CAMERAS, veh
                 raise DataError(f"{path}: frame {frame.get('token', '?')} lacks fields {missing}")
             by_scene.setdefault(str(frame["scene_name"]), []).append(frame)
         for name, members in by_scene.items():
+            if seen.setdefault(name, path) != path:
+                raise DataError(f"{path}: scene {name!r} is also in {seen[name]} (split {seen[name].parent.name!r}, "
+                                f"here {path.parent.name!r}); a scene belongs to one log and one split")
             members.sort(key=lambda f: int(f["timestamp"]))
             log_name = str(members[0].get("log_name", path.stem))
             split = splits.get(name, splits.get(log_name, path.parent.name))

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -57,6 +58,7 @@ from driveworld.data.index import (
 from driveworld.data.maps import map_source
 from driveworld.data.nuscenes_root import read_json as _read_json
 from driveworld.data.nuscenes_root import read_nuscenes_root, resolve_version
+from driveworld.files import report_sweep
 
 log = logging.getLogger(__name__)
 COMMAND_HORIZON_US = 3_000_000
@@ -164,7 +166,8 @@ def _assemble(root: Path, scenes: list[SceneSamples], meta_json: dict, on_error:
                     raise DataError(problem)
                 log.warning("%s (recorded; clips that need this sample are refused or skipped)", problem)
             sample_rows.append({"token": sample.token, "cams": sample.cams, "occ": sample.occ, "flow": sample.flow,
-                                "problems": problems, "image_problems": image_problems})
+                                "problems": problems, "image_problems": image_problems}
+                               | ({"sizes": sample.image_sizes} if sample.image_sizes is not None else {}))
             for name, value in (("timestamps", sample.timestamp), ("scene", len(scene_rows)),
                                 ("ego2global", sample.ego2global), ("intrinsics", sample.intrinsics),
                                 ("cam2ego", sample.cam2ego), ("actions", actions[i]),
@@ -279,8 +282,12 @@ def build_index(dataroot: Path, version: str | None, occ: str, out: Path, split:
         raise DataError(f"{root}: no samples{f' in split {split!r}' if split else ''}")
     scene_rows, sample_rows, arrays, attribute_names = _assemble(root, scenes, meta_json, on_error, vehicle,
                                                                  labelled=occ != OCC_NONE)
+    # An index inside its root records the way there too: copied or moved with the root, it reads the copy.
+    index_dir = Path(out).resolve().parent
+    inside = index_dir == root or root in index_dir.parents
     meta = {
         "format": fmt, "dataroot": str(root), "version": version, "occ": occ,
+        "dataroot_from_index": os.path.relpath(root, index_dir) if inside else None,
         "occ_grid": GRIDS[occ].to_json() if occ in GRIDS else None, "cameras": list(channels),
         "detection_classes": list(NUSC_DETECTION_CLASSES), "attribute_names": attribute_names,
         "vehicle": vehicle.to_json(), "generator": __version__,
@@ -292,6 +299,7 @@ def build_index(dataroot: Path, version: str | None, occ: str, out: Path, split:
 
 def cmd_prepare(args: argparse.Namespace) -> int:
     """``driveworld prepare``: build the index; a data problem prints one line on stderr and returns 2."""
+    report_sweep(Path(args.out).parent, "prepare")  # what a killed prepare left beside --out
     try:
         path = build_index(Path(args.dataroot), args.version, args.occ, Path(args.out), split=args.split,
                            on_error=args.on_error, cameras=getattr(args, "cameras", None),

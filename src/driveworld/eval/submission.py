@@ -47,6 +47,7 @@ from nuscenes.eval.detection.evaluate import DetectionEval
 
 from driveworld.eval.detection import DETECTION_CONFIG, BoxSet, attribute_of, box_to_global, detection_summary
 from driveworld.eval.tracking import TRACKING_CONFIG, tracking_summary
+from driveworld.files import atomic_write
 
 Results = dict[str, list[dict]]
 
@@ -103,11 +104,7 @@ def write_submission(path: str | Path, results: Results, meta: Mapping[str, bool
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"meta": dict(meta if meta is not None else submission_meta()), "results": results}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, json.dumps(payload).encode())
 
 
 def open_nuscenes(dataroot: str | Path, version: str):

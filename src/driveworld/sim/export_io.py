@@ -15,7 +15,6 @@ import io
 import json
 import os
 import shutil
-import tempfile
 import zipfile
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
@@ -27,7 +26,7 @@ import numpy as np
 from PIL import Image
 from pyquaternion import Quaternion
 
-from ..files import umask
+from ..files import temp_sibling
 from .record import CanSample, SceneRecord
 
 JPEG_QUALITY = 90
@@ -56,15 +55,21 @@ def atomic_root(out: Path, overwrite: bool) -> Iterator[Path]:
     if out.exists() and not overwrite and not (out.is_dir() and not any(out.iterdir())):
         raise FileExistsError(f"export root {out} already exists and is not empty (pass overwrite=True)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    # A sibling, so the final rename stays on one filesystem and is atomic. mkdtemp makes it 0o700: give the
-    # root the permissions of a folder the user creates (0o777 less the umask), as every folder inside has.
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~umask())
+    # A sibling (one file system: the final rename is atomic) under driveworld's temporary name, which the next
+    # run sweeps if this one is killed. mkdir gives it the permissions of a folder the user creates.
+    tmp = temp_sibling(out)
+    tmp.mkdir()
     try:
         yield tmp
         _replace(tmp, out)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(err, OSError) and err.errno is not None and not isinstance(err, FileExistsError):
+            # A full disk, a quota: name the export and the file (not the temporary root's long name).
+            where = Path(err.filename).relative_to(tmp) if err.filename and Path(err.filename).is_relative_to(tmp) \
+                else err.filename
+            raise OSError(err.errno, f"{out}: the export failed writing {where} ({err.strerror}); the partial "
+                                     f"export was removed and {out} is as it was") from err
         raise
 
 
@@ -137,7 +142,7 @@ def _replace(tmp: Path, out: Path) -> None:
     if not out.exists():
         os.rename(tmp, out)
         return
-    old = tmp.with_name(tmp.name + ".old")
+    old = temp_sibling(out, old=True)  # renamed back by the next run's sweep if a kill lands between the renames
     os.rename(out, old)
     try:
         os.rename(tmp, out)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from driveworld.classes import FREE, OCC3D_COLORS
+from driveworld.files import atomic_write
 from driveworld.sim.record import FrameRecord
 
 
@@ -39,9 +41,9 @@ def preview_image(frame: FrameRecord) -> np.ndarray:
 
 
 def save_preview(frame: FrameRecord, path: Path) -> Path:
+    """Write the preview PNG of ``frame`` to ``path`` atomically (``files.atomic_write``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.png")
-    Image.fromarray(preview_image(frame)).save(tmp)
-    tmp.replace(path)
-    return path
+    buffer = io.BytesIO()
+    Image.fromarray(preview_image(frame)).save(buffer, format="PNG")
+    return atomic_write(path, buffer.getvalue())
 

@@ -34,6 +34,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
+from driveworld.files import temp_sibling
+
 FORMAT_VERSION = 1
 LATEST = "latest"
 _NAME = re.compile(r"^step_(\d{7,})\.json$")
@@ -70,7 +72,7 @@ def _fsync_dir(directory: Path) -> None:
 def atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see either the old file or the complete new one."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temp_sibling(path)  # driveworld's temporary name: the next run sweeps it if this one is killed
     try:
         with open(tmp, "wb") as f:
             f.write(data)
