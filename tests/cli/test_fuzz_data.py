@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import shutil
 import signal
 import zipfile
@@ -47,7 +48,16 @@ def _damage(path: Path, how: str, rng: np.random.Generator) -> None:
     """Damage ``path`` in place: "flip" a few bits anywhere, "truncate" it, or for a zip, "member": flip bits of
     its members' content and re-zip (the CRCs then match: the damage reaches the parsers, not just zipfile)."""
     data = path.read_bytes()
-    if how == "flip":
+    if how == "value" and path.suffix == ".npz":  # the index: its index.json so, re-zipped
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            members = {name: zf.read(name) for name in zf.namelist()}
+        members["index.json"] = json.dumps(_replace_leaf(json.loads(members["index.json"]), rng)).encode()
+        with zipfile.ZipFile(path, "w") as zf:
+            for name, content in members.items():
+                zf.writestr(name, content)
+    elif how == "value":  # well-formed JSON, one leaf of one record replaced by a value of another kind
+        path.write_text(json.dumps(_replace_leaf(json.loads(data), rng)))
+    elif how == "flip":
         path.write_bytes(_flip(data, rng, 4))
     elif how == "truncate":
         path.write_bytes(data[:int(rng.integers(0, len(data)))])
@@ -57,6 +67,24 @@ def _damage(path: Path, how: str, rng: np.random.Generator) -> None:
         with zipfile.ZipFile(path, "w") as zf:
             for name, content in members.items():
                 zf.writestr(name, _flip(content, rng, 2) if content else content)
+
+
+_ODD_VALUES = (None, "x", -1, 1e300, [], {}, True, "../../etc/passwd")
+
+
+def _replace_leaf(obj, rng: np.random.Generator):
+    """``obj`` with one leaf, reached by random keys / indices, replaced by one of :data:`_ODD_VALUES`."""
+    node = obj
+    while True:
+        keys = list(node) if isinstance(node, dict) else list(range(len(node)))
+        if not keys:
+            return obj
+        key = keys[int(rng.integers(0, len(keys)))]
+        if isinstance(node[key], (dict, list)) and node[key] and rng.uniform() < 0.85:
+            node = node[key]
+            continue
+        node[key] = _ODD_VALUES[int(rng.integers(0, len(_ODD_VALUES)))]
+        return obj
 
 
 def _hashes(root: Path) -> dict[str, str]:
@@ -96,12 +124,12 @@ def _tables(root: Path) -> list[str]:
 
 
 # One damaged variant per file kind (and damage kind) and command; the RNG of each case is seeded by its name.
-CASES = [("index", how) for how in ("flip", "truncate", "member")] + [
+CASES = [("index", how) for how in ("flip", "truncate", "member", "value")] + [
     ("labels", how) for how in ("flip", "truncate", "member")] + [
     ("pickle", how) for how in ("flip", "truncate")] + [
     ("table:" + name, how) for name in ("calibrated_sensor.json", "ego_pose.json", "sample.json",
                                         "sample_annotation.json", "sample_data.json", "scene.json")
-    for how in ("flip", "truncate")]
+    for how in ("flip", "truncate", "value")]
 
 
 @pytest.mark.parametrize("kind, how", CASES, ids=[f"{k}-{h}" for k, h in CASES])

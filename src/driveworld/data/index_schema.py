@@ -36,7 +36,12 @@ def check_meta(path: Path, m: dict, a: dict[str, np.ndarray]) -> None:
             m["cameras"]):
         raise DataError(f"{where} cameras {m['cameras']!r}, expected distinct channel names")
     _expect(m.get("attribute_names", []), list, f"{where} attribute_names", "a list of names")
-    _expect(m.get("maps") or {}, dict, f"{where} maps", "an object of location -> map source")
+    _expect(m.get("maps", {}), dict, f"{where} maps", "an object of location -> map source")
+    for location, source in m.get("maps", {}).items():
+        if source is not None and not (isinstance(source, dict) and all(isinstance(source.get(k), str)
+                                                                         for k in ("kind", "path"))):
+            raise DataError(f"{where} maps[{location!r}]: {source!r:.80}, expected null or an object with the "
+                            "strings 'kind' and 'path'")
     if m["occ"] in GRIDS and m["occ_grid"] != GRIDS[m["occ"]].to_json():
         raise DataError(f"{where} occ_grid {m['occ_grid']!r}, expected the {m['occ']} grid "
                         f"{GRIDS[m['occ']].to_json()}")

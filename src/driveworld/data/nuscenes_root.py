@@ -206,6 +206,10 @@ def _nusc_sample(nusc, sample: dict, scene: str, root: Path, occ: str) -> Sample
     from nuscenes.eval.detection.utils import category_to_detection_name
 
     where = f"scene {scene} sample {sample['token']}"
+    timestamp = sample.get("timestamp")
+    if not isinstance(timestamp, int) or isinstance(timestamp, bool) or not 0 <= timestamp < 2**63:
+        raise DataError(f"sample.json record {sample['token']} ({where}): timestamp {timestamp!r:.40}, expected "
+                        "microseconds since the epoch (an integer)")
     if LIDAR not in sample["data"]:
         raise DataError(f"sample.json record {sample['token']} (scene {scene}) has no {LIDAR} keyframe: "
                         "sample_data.json needs one with is_key_frame true and this sample_token (its ego pose is "

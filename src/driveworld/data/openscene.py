@@ -240,6 +240,10 @@ def read_openscene_root(root: Path, cameras: Sequence[str] = NUPLAN_CAMERAS, veh
             missing = [k for k in _FRAME_KEYS if k not in frame]
             if missing:
                 raise DataError(f"{path}: frame {frame.get('token', '?')} lacks fields {missing}")
+            ts = frame["timestamp"]
+            if not isinstance(ts, (int, np.integer)) or isinstance(ts, bool) or not 0 <= ts < 2**63:
+                raise DataError(f"{path}: frame {frame['token']!r:.40} has timestamp {ts!r:.40}, expected "
+                                "microseconds since the epoch (an integer)")
             by_scene.setdefault(str(frame["scene_name"]), []).append(frame)
         for name, members in by_scene.items():
             if seen.setdefault(name, path) != path:
