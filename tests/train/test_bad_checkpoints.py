@@ -66,7 +66,8 @@ def fill_disk_at(monkeypatch, name: str) -> None:
 
     def fake_open(file, mode="r", *args, **kwargs):
         f = real_open(file, mode, *args, **kwargs)
-        return _FullDisk(f) if "w" in mode and Path(file).name.startswith(f".{name}.tmp") else f
+        temp = Path(file).name.startswith(".driveworld-tmp-") and Path(file).name.endswith(f"-{name}")
+        return _FullDisk(f) if "w" in mode and temp else f
 
     monkeypatch.setattr(ckpt_mod, "open", fake_open, raising=False)
 
