@@ -1,4 +1,4 @@
-"""Bad inputs that were accepted silently (docs/reliability.md rows 72-75): an image of another size than its
+"""Bad inputs that were accepted silently (docs/reliability.md rows 56-59): an image of another size than its
 table records, a scene in two splits, a copied index that read the original root, and index.json fields of
 the wrong type or out of range."""
 
