@@ -179,7 +179,7 @@ def test_encoder_passes_the_previous_bev_and_lss_refuses_it():
         lss(images, k, e, prev_bev=torch.zeros(1, 32, 25, 25), cur2prev=torch.eye(4)[None])
     enc_cfg = dataclasses.replace(cfg.encoder, view_transform="bevformer", feature_levels=3, bevformer_layers=1)
     torch.manual_seed(0)
-    bev = build_encoder(enc_cfg, cfg.grid)
+    bev = build_encoder(enc_cfg, cfg.grid, cfg.num_cameras)
     assert bev.temporal and bev.neck.num_outs == 3
     first = bev(images, k, e)
     assert first.shape == (1, enc_cfg.channels, cfg.grid.ny, cfg.grid.nx)

@@ -37,7 +37,7 @@ def _encoder(chunk: int = 0, norm_eval: bool = True, view_transform: str = "bevf
     cfg = preset("debug")
     enc = dataclasses.replace(cfg.encoder, norm_eval=norm_eval, backbone_chunk=chunk, view_transform=view_transform)
     torch.manual_seed(0)
-    return build_encoder(enc, cfg.grid)
+    return build_encoder(enc, cfg.grid, cfg.num_cameras)
 
 
 def _inputs(n: int = 2, b: int = 2) -> tuple[torch.Tensor, ...]:

@@ -188,8 +188,7 @@ def test_bevformer_view_transform_trains(debug_cfg, synthetic_batch):
     loss, _ = model(synthetic_batch(cfg))  # pre-training: every frame without a previous BEV
     loss.backward()
     assert model.encoder.view_transform.bev_embedding.weight.grad.any()
-    with pytest.raises(ValueError, match="num_cams"):
-        dataclasses.replace(debug_cfg, encoder=dataclasses.replace(encoder, num_cams=6))
+    assert model.encoder.view_transform.cams_embeds.shape[0] == cfg.num_cameras  # the rig's camera count
 
 
 def test_presets():

@@ -50,7 +50,7 @@ class EncoderConfig:
     uses BEVFormer's caffe style and ``frozen_stages=1``, which is why it needs ``weights`` to train.
     ``bevformer_*``: the BEVFormer encoder (``models.bevformer``), defaults BEVFormer base's: 6 layers of 8 heads,
     4 reference heights per pillar, 8 cross-attention points per head and level (over ``feature_levels`` FPN
-    levels from ``stride`` on), 4 temporal points, ``num_cams`` camera embeddings (= the model's num_cameras).
+    levels from ``stride`` on), 4 temporal points; its camera embeddings are the model's ``num_cameras``.
     """
 
     depth: int = 18
@@ -70,7 +70,6 @@ class EncoderConfig:
     bevformer_points: int = 8  # spatial cross-attention points per head and level, spread over the heights
     bevformer_temporal_points: int = 4  # temporal self-attention points per head
     bevformer_chunk_cameras: int = 0  # camera maps sampled at a time (0: all; 1 under activation checkpointing)
-    num_cams: int = 6  # BEVFormer's camera embeddings
     # Freeze the backbone's BatchNorms (BEVFormer / UniAD: requires_grad=False, norm_eval=True); see ResNetBackbone.
     norm_eval: bool = False
     # Images through the backbone at a time under activation checkpointing, each group recomputed in backward
@@ -145,9 +144,6 @@ class WorldModelConfig:
         if self.encoder.stride not in (4, 8, 16, 32):
             raise ValueError(f"encoder.stride must be a ResNet stage stride (4, 8, 16, 32), got "
                              f"{self.encoder.stride}")
-        if self.encoder.view_transform == "bevformer" and self.encoder.num_cams != self.num_cameras:
-            raise ValueError(f"encoder.num_cams={self.encoder.num_cams} (BEVFormer's camera embeddings) must equal "
-                             f"num_cameras={self.num_cameras}")
         if self.encoder.backbone_chunk < 0 or (self.encoder.backbone_chunk and not self.encoder.norm_eval):
             raise ValueError(f"encoder.backbone_chunk={self.encoder.backbone_chunk} must be >= 0 and needs "
                              "encoder.norm_eval=true: with trainable BatchNorm each group of images would be "
@@ -159,7 +155,8 @@ class WorldModelConfig:
             raise ValueError("observe_steps must be >= 1 and imagine_steps >= 0")
 
 
-def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
+def build_encoder(cfg: EncoderConfig, grid: BEVGrid, num_cameras: int = 6) -> BEVEncoder:
+    """The encoder of ``cfg`` over ``grid``; ``num_cameras``: the rig's (the BEVFormer encoder's camera embeddings)."""
     stages = [s for s, stride in zip((1, 2, 3, 4), (4, 8, 16, 32), strict=True) if stride >= cfg.stride]
     backbone = ResNetBackbone(cfg.depth, cfg.base_width, dcn_stages=(3, 4) if cfg.dcn else (),
                               out_stages=stages, norm_eval=cfg.norm_eval, style=cfg.style,
@@ -170,7 +167,7 @@ def build_encoder(cfg: EncoderConfig, grid: BEVGrid) -> BEVEncoder:
     if cfg.view_transform == "lss":
         view = LiftSplatShoot(cfg.channels, cfg.channels, grid, cfg.depth_bins)
     else:
-        view = BEVFormerEncoder(cfg.channels, grid, cfg.num_cams, cfg.bevformer_layers, cfg.bevformer_heads,
+        view = BEVFormerEncoder(cfg.channels, grid, num_cameras, cfg.bevformer_layers, cfg.bevformer_heads,
                                 cfg.feature_levels, cfg.bevformer_heights, cfg.bevformer_points,
                                 cfg.bevformer_temporal_points, chunk_cameras=cfg.bevformer_chunk_cameras)
     bev_net = BEVResNet(cfg.channels, cfg.bev_blocks, cfg.bev_levels) if cfg.bev_blocks else None
@@ -202,7 +199,7 @@ def _shared_modules(cfg: WorldModelConfig) -> dict[str, nn.Module | None]:
     Each draws its initial weights from a stream named after it, so they start from the same weights whichever
     objective or ablation switch builds them, and whatever was built before them: a comparison of objectives or
     ablation rows does not also compare initialisations (so their step-0 outputs agree)."""
-    return {"encoder": _seeded("encoder", lambda: build_encoder(cfg.encoder, cfg.grid)),
+    return {"encoder": _seeded("encoder", lambda: build_encoder(cfg.encoder, cfg.grid, cfg.num_cameras)),
             "occupancy_head": _seeded("occupancy_head", lambda: _build_occupancy_head(cfg)),
             "prompt": _seeded("prompt", lambda: _build_prompt(cfg))}
 
@@ -237,8 +234,7 @@ def debug() -> WorldModelConfig:
     return WorldModelConfig(
         observe_steps=2, imagine_steps=2, num_cameras=2, image_size=(32, 88),
         grid=BEVGrid(nx=25, ny=25), occ_size=(25, 25, 4),
-        encoder=EncoderConfig(depth=18, base_width=16, channels=32, stride=8, depth_bins=(1.0, 41.0, 2.5),
-                              num_cams=2),  # num_cams: the BEVFormer encoder's, when tests switch to it
+        encoder=EncoderConfig(depth=18, base_width=16, channels=32, stride=8, depth_bins=(1.0, 41.0, 2.5)),
         mssm=MSSMConfig(embed_dim=64, hidden_dim=64, state_dim=16, memory_size=4, memory_heads=2,
                         num_objects=4),
         decoder=DecoderConfig(channels=32, upsamples=2, occ_channels=8, policy_hidden=64),

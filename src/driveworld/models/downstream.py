@@ -329,7 +329,7 @@ def build_downstream(world_cfg: WorldModelConfig, cfg: DownstreamConfig) -> Down
     # The same arguments as the world model's prompt (models.build), so pre-trained prompt weights fit.
     prompt = (TaskPrompt(c, (grid.ny, grid.nx), world_cfg.decoder.channels, world_cfg.decoder.upsamples)
               if world_cfg.task_prompt else None)
-    encoder = build_encoder(world_cfg.encoder, grid)
+    encoder = build_encoder(world_cfg.encoder, grid, world_cfg.num_cameras)
     history = min(cfg.history if cfg.history is not None else world_cfg.observe_steps - 1,
                   world_cfg.observe_steps - 1) if cfg.temporal else 0
     chained = getattr(encoder, "temporal", False)
