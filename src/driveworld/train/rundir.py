@@ -17,6 +17,7 @@ from pathlib import Path
 import torch.distributed as dist
 
 from driveworld.config import RunConfig, apply_overrides, from_yaml, to_yaml
+from driveworld.files import report_sweep
 from driveworld.train.checkpoint import (
     RESUME_SIDECAR,
     atomic_write,
@@ -103,13 +104,16 @@ def _as_recorded(cfg: RunConfig, meta: dict) -> RunConfig:
 
 
 def open_run_dir(cfg: RunConfig, out_dir: Path, resume: bool, is_main: bool) -> RunConfig:
-    """Lock the run directory (rank 0), refuse to train over an existing run unless resuming, refuse a resume
+    """Lock the run directory (rank 0) and remove the temporaries a killed run left in it (``files.sweep_temps``),
+    refuse to train over an existing run unless resuming, refuse a resume
     the latest checkpoint cannot continue; only then rank 0 writes the resolved config.yaml. Returns ``cfg`` as
     the run's checkpoints record it (``_as_recorded``), the config to train with."""
     out_dir = Path(out_dir)
     check_compile(cfg)
     if is_main:
         lock_run_dir(out_dir)
+        for folder in (out_dir, out_dir / "checkpoints"):  # what a killed run left (config.yaml, checkpoints)
+            report_sweep(folder, "run")
     latest = find_latest(out_dir / "checkpoints")
     if not resume and latest is not None:
         raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume to continue that run, "
