@@ -247,7 +247,8 @@ def test_build_with_a_temporal_encoder_has_no_fusion_and_refuses_a_short_trackin
     from driveworld.models import downstream
 
     world = _cfg(debug_cfg)
-    monkeypatch.setattr(downstream, "build_encoder", lambda cfg, grid: StandInTemporalEncoder(cfg.channels, grid))
+    monkeypatch.setattr(downstream, "build_encoder",
+                        lambda cfg, grid, cameras: StandInTemporalEncoder(cfg.channels, grid))
     model = build_downstream(world, DownstreamConfig(tasks=("detection", "planning")))
     assert model.chained and model.fusion is None and model.history == world.observe_steps - 1
     assert build_downstream(world, DownstreamConfig(tasks=("detection",), history=1)).history == 1
