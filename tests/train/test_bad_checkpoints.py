@@ -17,8 +17,8 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
+from driveworld import files as files_mod
 from driveworld.pretrain import build_model
-from driveworld.train import checkpoint as ckpt_mod
 from driveworld.train.checkpoint import (
     CheckpointError,
     CheckpointWriteError,
@@ -67,9 +67,9 @@ def fill_disk_at(monkeypatch, name: str) -> None:
     def fake_open(file, mode="r", *args, **kwargs):
         f = real_open(file, mode, *args, **kwargs)
         temp = Path(file).name.startswith(".driveworld-tmp-") and Path(file).name.endswith(f"-{name}")
-        return _FullDisk(f) if "w" in mode and temp else f
+        return _FullDisk(f) if ("w" in mode or "x" in mode) and temp else f
 
-    monkeypatch.setattr(ckpt_mod, "open", fake_open, raising=False)
+    monkeypatch.setattr(files_mod, "open", fake_open, raising=False)  # checkpoints write through files.atomic_write
 
 
 @pytest.mark.parametrize("name", ["step_0000004.safetensors", "step_0000004.state.pt", "step_0000004.json",

@@ -9,9 +9,9 @@ from safetensors.torch import load_file, save_file
 from torch.utils.data import default_collate
 from torchvision.models import resnet18
 
+from driveworld import files as files_mod
 from driveworld.models.backbone import ResNetBackbone, load_backbone_weights
 from driveworld.pretrain import build_model, export_encoder
-from driveworld.train import checkpoint as ckpt_mod
 from driveworld.train.checkpoint import (
     CheckpointError,
     complete_checkpoints,
@@ -54,7 +54,7 @@ def test_failure_mid_write_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
             raise OSError("disk full")
         real_replace(src, dst)
 
-    monkeypatch.setattr(ckpt_mod.os, "replace", crash_on_second)
+    monkeypatch.setattr(files_mod.os, "replace", crash_on_second)  # checkpoints write through files.atomic_write
     with pytest.raises(OSError, match="disk full"):
         _save(tmp_path, 4)
     monkeypatch.undo()

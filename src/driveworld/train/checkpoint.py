@@ -23,7 +23,6 @@ import functools
 import io
 import json
 import math
-import os
 import pickle
 import re
 import subprocess
@@ -34,7 +33,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
-from driveworld.files import temp_sibling
+from driveworld.files import atomic_write
 
 FORMAT_VERSION = 1
 LATEST = "latest"
@@ -56,32 +55,6 @@ class Checkpoint:
     state: dict
     meta: dict
     path: Path  # the .safetensors file
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # platforms whose directories cannot be opened: the rename is still atomic
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see either the old file or the complete new one."""
-    path = Path(path)
-    tmp = temp_sibling(path)  # driveworld's temporary name: the next run sweeps it if this one is killed
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
 
 
 def finite_json(obj: object) -> object:
