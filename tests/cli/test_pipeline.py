@@ -7,16 +7,12 @@ import json
 import pytest
 
 from driveworld.cli import main
+from tests.cli.conftest import make_world
 
 
 @pytest.fixture(scope="module")
 def index(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipeline") / "world"
-    assert main(["sim", "--preset", "tiny", "--scenes", "2", "--keyframes", "8", "--seed", "2", "--out", str(root),
-                 "--quiet"]) == 0
-    assert main(["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", "occ3d", "--out",
-                 str(root / "index.npz")]) == 0
-    return root / "index.npz"
+    return make_world(tmp_path_factory.mktemp("pipeline") / "world", scenes=2, seed=2) / "index.npz"
 
 
 def test_pretrain_finetune_evaluate_visualize(index, tmp_path, capsys):

@@ -19,6 +19,7 @@ from driveworld.data import DataError
 from driveworld.data.dataset import ClipDataset
 from driveworld.data.index import ClipIndex
 from driveworld.data.prepare import build_index
+from tests.data.test_bad_inputs import _openscene_copy
 
 VERSION = "v1.0-trainval"
 KW = {"T": 2, "L": 1, "occ_size": (25, 25, 2), "flow": False}
@@ -76,12 +77,8 @@ def test_scene_in_two_splits_is_refused(world, tmp_path):
 
 
 def test_openscene_scene_in_two_split_folders_is_refused(world, tmp_path):
-    root = tmp_path / "os"
-    shutil.copytree(world.os_root / "meta_datas", root / "meta_datas")
-    shutil.copy(world.os_root / "driveworld_meta.json", root / "driveworld_meta.json")
-    for name in ("sensor_blobs", "occupancy"):
-        (root / name).symlink_to(world.os_root / name, target_is_directory=True)
-    first = sorted((root / "meta_datas").glob("*/*.pkl"))[0]
+    root, pickles = _openscene_copy(world, tmp_path)
+    first = pickles[0]
     other = root / "meta_datas" / ("val" if first.parent.name != "val" else "train") / "copy.pkl"
     other.parent.mkdir(exist_ok=True)
     shutil.copy(first, other)
