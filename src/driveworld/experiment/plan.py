@@ -38,7 +38,9 @@ class Budget:
     # drive_horizon_s (``driveworld drive``, non-reactive); 0 drives none
     drive_scenes: int = 0
     drive_horizon_s: float = 8.0
-    # `probe`: optimiser steps of the task heads on a frozen encoder's cached features (``experiment.probe``)
+    # `probe`: optimiser steps of the task heads on a frozen encoder's cached features (``experiment.probe``). The
+    # heads are not free at the cpu preset: tracking runs the detection head and the temporal fusion on every
+    # observed frame, so a probe step costs about half a fine-tuning step.
     probe_steps: int = 0
 
 
@@ -50,7 +52,7 @@ BUDGETS: dict[str, Budget] = {
     # 2 cores: the `cpu` model preset (0.7-1.5 s a step alone, 2-4 s beside other jobs), worlds of 12 + 8 `small`
     # scenes (20 keyframes each); main = 2 pre-trainings + 12 fine-tunings.
     "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=100,
-                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=1000),
+                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=400),
 }
 
 WORLD_SEEDS = {"pretrain": 101, "finetune": 202}  # different seeds: different towns, traffic and routes
