@@ -112,17 +112,29 @@ class TemporalSelfAttention(nn.Module):
         mix = torch.cat([prev, query + pos], dim=-1)
         offsets = self.sampling_offsets(mix).view(b, q, h, k, 1, p, 2).permute(0, 3, 2, 1, 4, 5, 6)
         attn = self.attention_weights(mix).view(b, q, h, k, p).softmax(-1).permute(0, 3, 2, 1, 4)
-        value = self.value_proj(torch.stack([prev, current], dim=1).flatten(0, 1))  # (B * 2, Q, C)
-        maps = _per_head(value, h).view(b * k * h, c // h, self.grid.ny, self.grid.nx)
         m = b * k * h
-        args = (maps, self.references.to(maps.dtype).expand(m, q, 1, 2), offsets.reshape(m, q, 1, p, 2),
-                attn.reshape(m, q, p), query.new_ones(m, q, 1, dtype=torch.bool))
+        args = (prev, current, offsets.reshape(m, q, 1, p, 2), attn.reshape(m, q, p))
         if checkpointing and torch.is_grad_enabled():
-            sampled = checkpoint(vt._sample_and_weigh, *args, use_reentrant=False)
+            sampled = checkpoint(self._project_and_sample, *args, use_reentrant=False)
         else:
-            sampled = vt._sample_and_weigh(*args)  # (B * 2 * H, C / H, Q)
+            sampled = self._project_and_sample(*args)  # (B * 2 * H, C / H, Q)
         fused = sampled.reshape(b, k, c, q).mean(dim=1).transpose(1, 2)
         return query + self.output_proj(fused)
+
+
+    def _project_and_sample(self, prev: torch.Tensor, current: torch.Tensor, offsets: torch.Tensor,
+                            attn: torch.Tensor) -> torch.Tensor:
+        """The queue's values projected per head and sampled -> (B * 2 * H, C / H, Q). Inside the checkpoint, so
+        a checkpointed layer keeps only prev / current, which every layer shares, not a per-layer (B * 2, Q, C)
+        stack of them and its per-head copy; without a history the query's projection serves both entries."""
+        b, q, c = prev.shape
+        h = self.num_heads
+        proj = self.value_proj(prev)
+        value = torch.stack([proj, proj if current is prev else self.value_proj(current)], dim=1).flatten(0, 1)
+        maps = _per_head(value, h).view(b * self.queue * h, c // h, self.grid.ny, self.grid.nx)
+        m = maps.shape[0]
+        return vt._sample_and_weigh(maps, self.references.to(maps.dtype).expand(m, q, 1, 2), offsets, attn,
+                                    prev.new_ones(m, q, 1, dtype=torch.bool))
 
 
 class MSDeformableAttention3D(nn.Module):
@@ -139,20 +151,23 @@ class MSDeformableAttention3D(nn.Module):
         _init_deformable(self.sampling_offsets, self.attention_weights, num_heads, num_levels, num_points)
 
 
-def _sample_levels(values: list[torch.Tensor], refs: list[torch.Tensor], offsets: torch.Tensor,
+def _sample_levels(value_proj: nn.Linear, feats: list[torch.Tensor], refs: list[torch.Tensor], offsets: torch.Tensor,
                    attn: torch.Tensor, rows: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """Multi-level, multi-head deformable sampling of M camera maps -> (M, C, Q).
 
-    values: per level (M, C, h_l, w_l); refs: per level (M, Q, Z, 2) pixels of that level; offsets (B, Q, H, L,
-    P / Z, Z, 2) pixels (BEVFormer's point layout: point-major, height-minor) and attn (B, Q, H, L, P / Z, Z),
+    feats: per level (M, C, h_l, w_l), projected by ``value_proj`` here, so a checkpointed chunk keeps only the
+    features (which every layer shares), not a per-layer projection of every camera's levels; refs: per level
+    (M, Q, Z, 2) pixels of that level; offsets (B, Q, H, L, P / Z, Z, 2) pixels (BEVFormer's point layout:
+    point-major, height-minor) and attn (B, Q, H, L, P / Z, Z),
     softmaxed over levels x points, of every batch row, picked per map by ``rows`` (M,) here, so a checkpointed
     chunk keeps no copy of them for backward; visible (M, Q) whether the camera sees the pillar at all.
     """
     offsets, attn = offsets.index_select(0, rows), attn.index_select(0, rows)
     m, q, h, _, pz, z, _ = offsets.shape
     total = None
-    for lvl, (maps, ref) in enumerate(zip(values, refs, strict=True)):
-        c, hl, wl = maps.shape[1:]
+    for lvl, (f, ref) in enumerate(zip(feats, refs, strict=True)):
+        c, hl, wl = f.shape[1:]
+        maps = value_proj(f.flatten(2).transpose(1, 2)).transpose(1, 2).reshape(m, c, hl, wl)
         per_head = maps.reshape(m * h, c // h, hl, wl)
         off = offsets[:, :, :, lvl].permute(0, 2, 1, 4, 3, 5).reshape(m * h, q, z, pz, 2)
         weight = attn[:, :, :, lvl].permute(0, 2, 1, 4, 3).reshape(m * h, q, z * pz)
@@ -187,11 +202,7 @@ class SpatialCrossAttention(nn.Module):
         x = query + pos
         offsets = att.sampling_offsets(x).view(b, q, h, lv, p // z, z, 2)
         attn = att.attention_weights(x).view(b, q, h, lv * p).softmax(-1).view(b, q, h, lv, p // z, z)
-        values = []
-        for f in feats:
-            hl, wl = f.shape[-2:]
-            v = att.value_proj(f.flatten(0, 1).flatten(2).transpose(1, 2))  # (B * N, h w, C)
-            values.append(v.transpose(1, 2).reshape(b * n, c, hl, wl))
+        feats = [f.flatten(0, 1) for f in feats]  # (B * N, C, h_l, w_l)
         refs = [r.flatten(0, 1).to(query.dtype) for r in refs]
         seen = visible.flatten(0, 1)
         frame = torch.arange(b * n, device=query.device) // n  # (B * N,) batch row of every map
@@ -199,8 +210,8 @@ class SpatialCrossAttention(nn.Module):
         total = None
         for i in range(0, b * n, step):
             rows = frame[i:i + step]
-            args = ([v[i:i + step] for v in values], [r[i:i + step] for r in refs], offsets, attn, rows,
-                    seen[i:i + step])
+            args = (att.value_proj, [f[i:i + step] for f in feats], [r[i:i + step] for r in refs], offsets, attn,
+                    rows, seen[i:i + step])
             part = (checkpoint(_sample_levels, *args, use_reentrant=False) if chunk > 0 and torch.is_grad_enabled()
                     else _sample_levels(*args))
             total = (part.new_zeros(b, c, q) if total is None else total).index_add(0, rows, part)
