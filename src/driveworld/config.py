@@ -139,8 +139,7 @@ class TrainConfig:
             "grad_accum": self.grad_accum >= 1, "log_every": self.log_every >= 1,
             "ckpt_every": self.ckpt_every >= 0, "keep_last": self.keep_last >= 1, "eval_every": self.eval_every >= 0,
             "eval_clips": self.eval_clips >= 0, "max_bad_steps": self.max_bad_steps >= 1,
-            "backbone_lr_mult": 0 < self.backbone_lr_mult < math.inf,
-        }
+            "backbone_lr_mult": 0 < self.backbone_lr_mult < math.inf}
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ConfigError(f"out of range: {', '.join(f'train.{k}={getattr(self, k)!r}' for k in bad)}")
@@ -298,17 +297,18 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
 def _from_dict(cls: type, data: dict, path: str = "") -> Any:
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls) if f.init]
-    kwargs = {}
-    for key, value in data.items():
-        where = f"{path}.{key}" if path else str(key)
-        if key not in names:
-            raise ConfigError(f"unknown key {where!r}{_suggest(str(key), names, f'{path}.' if path else '')}")
-        kwargs[key] = _coerce(value, hints[key], where)
-    try:
+    try:  # a component's own checks: keys an earlier version wrote (``drop_retired``), then its __post_init__
+        data = cls.drop_retired(data) if hasattr(cls, "drop_retired") else data
+        kwargs = {}
+        for key, value in data.items():
+            where = f"{path}.{key}" if path else str(key)
+            if key not in names:
+                raise ConfigError(f"unknown key {where!r}{_suggest(str(key), names, f'{path}.' if path else '')}")
+            kwargs[key] = _coerce(value, hints[key], where)
         return cls(**kwargs)
     except ConfigError:
         raise
-    except (ValueError, TypeError) as err:  # a component's own __post_init__ validation
+    except (ValueError, TypeError) as err:
         raise ConfigError(f"{path or 'config'}: {err}") from None
 
 

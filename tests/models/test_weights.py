@@ -283,3 +283,4 @@ def test_mmdet_export_writes_a_bevformer_encoder_under_bevformers_names(tmp_path
     back = bevformer_from_mmdet(state)
     assert back.keys() == view.state_dict().keys()
     assert all(torch.equal(back[k], v) for k, v in view.state_dict().items())
+

@@ -109,3 +109,14 @@ def test_config_show_prints_the_resolved_yaml(capsys):
     assert main(["config", "show", "--preset", "debug", "--set", "model.ssp.fram=own"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "did you mean 'model.ssp.frame'" in err[0]
+
+
+def test_a_stored_lss_config_drops_the_retired_cross_attention_keys_and_a_bevformer_one_is_refused():
+    from driveworld.config import ConfigError, from_yaml, run_preset, to_yaml
+
+    text = to_yaml(run_preset("debug"))
+    old = text.replace("  encoder:\n", "  encoder:\n    sca_heights: 4\n    sca_layers: 1\n", 1)
+    assert "sca_heights" in old and from_yaml(old) == run_preset("debug")  # an earlier LSS run.yaml still reads
+    bevformer = old.replace("view_transform: lss", "view_transform: bevformer")
+    with pytest.raises(ConfigError, match=r"model.encoder: \['sca_heights', 'sca_layers'\]: a run of an earlier"):
+        from_yaml(bevformer)

@@ -78,6 +78,18 @@ class EncoderConfig:
     bev_blocks: int = 2  # residual blocks per level of the BEV encoder after the view transform (0: none)
     bev_levels: int = 3  # its resolution levels (models.bev_net)
 
+    @staticmethod
+    def drop_retired(data: dict) -> dict:
+        """``data`` (a stored encoder config) without the keys of the single spatial cross-attention layer that the
+        BEVFormer-class encoder replaced (``sca_*``): they never shaped an LSS model, so an earlier LSS run stays
+        usable (resume, evaluate, ``--init``); a run of that layer has weights this encoder cannot load."""
+        retired = [k for k in data if str(k).startswith("sca_")]
+        if retired and data.get("view_transform", "lss") != "lss":
+            raise ValueError(f"{retired}: a run of an earlier driveworld whose BEVFormer view transform was one "
+                             "spatial cross-attention layer; the BEVFormer-class encoder (bevformer_*) that replaced "
+                             "it cannot load its weights: train a new run")
+        return {k: v for k, v in data.items() if k not in retired}
+
     def __post_init__(self) -> None:
         if self.style not in ("pytorch", "caffe"):
             raise ValueError(f"encoder.style must be 'pytorch' or 'caffe', got {self.style!r}")
