@@ -74,3 +74,29 @@ def test_finetuned_policy_picks_its_cameras_by_channel(tiny_world, run_dir):
     policy.channels = ("CAM_ROOF",)
     with pytest.raises(ValueError, match="CAM_ROOF"):
         policy.reset(start)
+
+
+def test_the_policy_encodes_each_frame_once_and_plans_as_from_the_images(tiny_world, run_dir, monkeypatch):
+    """The buffer's per-frame BEVs give the plans re-encoding the T frames' images gives (a temporal model)."""
+    import torch
+
+    start = SceneBuilder(load_world(tiny_world)).start(0)
+    cached, direct = FineTunedPolicy(run_dir), FineTunedPolicy(run_dir)
+    assert cached.model.fusion is not None  # the run is temporal: earlier frames reach the plan
+    torch.manual_seed(0)
+    torch.nn.init.normal_(cached.model.fusion.out.weight, std=0.2)
+    direct.model.load_state_dict(cached.model.state_dict())
+    monkeypatch.setattr(direct, "_bev", lambda frame: None)  # no BEV kept: every plan re-encodes the images
+    calls = []
+    encoder_forward = cached.model.encoder.forward
+    monkeypatch.setattr(cached.model.encoder, "forward", lambda *a, **k: calls.append(1) or encoder_forward(*a, **k))
+    rng = np.random.default_rng(1)
+    status = np.tile([5.0, 0.0, 0.0, 0.0], (4, 1))
+    for policy in (cached, direct):
+        policy.reset(start)
+    for k in range(cached.T + 2):
+        images = rng.integers(0, 255, (6, 32, 88, 3), dtype=np.uint8)
+        pose = np.array([1.5 * k, 0.1 * k, 0.05 * k])  # the ego moves: the alignment matters
+        obs = Observation(0.5 * k, pose, status, 2, images)
+        np.testing.assert_allclose(cached.plan(obs), direct.plan(obs), rtol=1e-5, atol=1e-5)
+    assert len(calls) == cached.T + 2  # one encoder pass per rendered frame

@@ -171,7 +171,10 @@ class FineTunedPolicy:
     """A ``driveworld finetune`` run with a planning head: the encoder sees the last T rendered frames (a rolling
     buffer: the first frame repeated until T have been seen), with their rear-axle poses (``keys.EGO2GLOBAL``)
     for a temporal model's ego-motion alignment, the head gets the route command and, if it was trained with it,
-    the ego status (speed, steering, acceleration)."""
+    the ego status (speed, steering, acceleration). Each frame is encoded once, when it is rendered: the buffer keeps
+    its BEV (``keys.BEV``), which is what re-encoding it would give, since the encoder sees one frame at a time in
+    eval mode; an encoder with temporal self-attention, whose BEV depends on the frames before, re-encodes the
+    window."""
 
     needs_images = True
 
@@ -222,8 +225,19 @@ class FineTunedPolicy:
             ks.append(k)
             es.append(e)
         st = obs.status[-1]
-        return (np.asarray(imgs, np.float32), np.asarray(ks), np.asarray(es), [st[0], st[3]], int(obs.t * 1e6),
-                ego2global(obs.pose))
+        frame = (np.asarray(imgs, np.float32), np.asarray(ks), np.asarray(es), [st[0], st[3]], int(obs.t * 1e6),
+                 ego2global(obs.pose))
+        return (*frame, None if self.model.chained else self._bev(frame))
+
+    def _bev(self, frame: tuple) -> torch.Tensor:
+        """(C, Y, X) BEV of one frame from the run's encoder (eval mode, no gradients)."""
+        from driveworld import keys
+        from driveworld.models.temporal import encode_single
+
+        batch = {k: torch.from_numpy(np.asarray(v, np.float32))[None, None]
+                 for k, v in zip((keys.IMAGES, keys.INTRINSICS, keys.CAM2EGO), frame[:3], strict=True)}
+        with torch.no_grad():
+            return encode_single(self.model.encoder, batch, [0])[0, 0]
 
     def plan(self, obs: Observation) -> np.ndarray:
         from driveworld import keys
@@ -240,6 +254,9 @@ class FineTunedPolicy:
                  keys.TIMESTAMPS: torch.tensor([stamps], dtype=torch.int64),
                  keys.EGO2GLOBAL: torch.from_numpy(np.stack([f[5] for f in frames]).astype(np.float64))[None],
                  keys.COMMAND: torch.full((1, self.T), obs.command, dtype=torch.int64)}
+        if frames[0][6] is not None:  # the frames' own BEVs in place of their images (the model reads keys.BEV)
+            batch[keys.BEV] = torch.stack([f[6] for f in frames])[None]
+            batch[keys.IMAGES] = torch.empty(1, self.T, 0)
         with torch.no_grad():
             return self.model.predict(batch)["plan"][0].numpy().astype(np.float64)
 
