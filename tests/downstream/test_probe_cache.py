@@ -55,3 +55,15 @@ def test_two_std_separation_rule():
     assert not ok and abs(gain - 0.1) < 1e-9 and abs(bar - 0.4) < 1e-9
     assert separated([1.0, 1.1], [2.0, 2.1], higher=False)[0]  # lower is better: 1.05 beats 2.05
     assert not separated([1.0], [0.0, 0.1], higher=True)[0]  # one seed: never separated
+
+
+def test_verdicts_are_in_the_tables_units():
+    from driveworld.experiment.report import verdicts
+
+    def row(name, iou):
+        return {"name": name, "finetune": [{"IoU_drivable": v} for v in iou]}
+
+    text = verdicts({"rows": [row("scratch", [0.43, 0.44, 0.435]), row("occ_single_frame", [0.55, 0.54, 0.548]),
+                              row("driveworld", [0.46, 0.47, 0.465])]})
+    assert "mapping, IoU-road %↑: DriveWorld vs scratch: yes (3.0 against 2 std = 1.0)" in text
+    assert "DriveWorld vs single-frame occupancy: no (-8.1 against 2 std = 1.1)" in text

@@ -266,12 +266,14 @@ def verdicts(result: dict) -> str:
                 continue
             ok, gain, bar = separated(values[a["name"]], values[b["name"]], higher)
             word = "yes" if ok else "no"
-            parts.append(f"{label}: {word} ({_f3(gain)} against 2 std = {_f3(bar)})" if not math.isnan(gain)
-                         else f"{label}: too few seeds")
+            scale = _SCALE.get(key, 1)  # in the table's units (points for the % columns)
+            parts.append(f"{label}: {word} ({gain * scale:.{_digits(scale)}f} against 2 std = "
+                         f"{bar * scale:.{_digits(scale)}f})" if not math.isnan(gain) else f"{label}: too few seeds")
         lines.append(f"- {family}, {_HEADER.get(key, key)}: " + "; ".join(parts))
     if not lines:
         return ""
-    return ("Does a row beat another by more than 2 std (the larger row std; gain in the metric's good direction)?\n\n"
+    return ("Does a row beat another by more than 2 std (the larger row std; gain in the metric's good direction, in "
+            "the table's units)?\n\n"
             + "\n".join(lines))
 
 
