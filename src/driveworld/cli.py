@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import dataclasses
 import errno
+import os
 import shutil
 import signal
 import sys
@@ -65,6 +66,16 @@ MAX_SIM_PIXELS = 2_000_000
 MAX_SIM_SIDE = 4096
 
 
+def sim_workers(n: int) -> int:
+    """The process count of ``sim --workers n``: n itself, or for 0 the CPUs this process may run on."""
+    if n < 0:
+        raise UserError(f"--workers {n}: expected a number of simulation processes >= 0 (0: one per CPU core, "
+                        "1: simulate in this process)")
+    if n == 0:  # the cores this process may use (a container or taskset may allow fewer than the machine has)
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return n
+
+
 def _check_sim_args(args: argparse.Namespace) -> None:
     if not 1 <= args.scenes <= MAX_SIM_SCENES:
         raise UserError(f"--scenes {args.scenes}: expected 1 to {MAX_SIM_SCENES:,} scenes")
@@ -95,6 +106,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from driveworld.sim.preview import save_preview
 
     _check_sim_args(args)
+    workers = sim_workers(args.sim_workers)
     cfg = _world_config(args)
     try:
         val_scenes(cfg, args.scenes)  # a split that cannot be made is refused before anything is simulated
@@ -122,9 +134,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     # Each scene is exported (its heavy files written, its arrays dropped) as soon as it is simulated, so memory
     # holds one scene plus the exporter's light records. The bar is updated by hand: iterating tqdm(generator)
     # would keep the previous scene referenced in tqdm's own loop while the next one is simulated.
+    # The scenes are closed first on an error, so that --workers processes stop before the export is cleaned up.
     with (export if export is not None else contextlib.nullcontext(),
-          tqdm(total=args.scenes, desc="simulating scenes", unit="scene", disable=args.quiet) as bar):
-        for scene in generate_world(cfg, args.scenes, args.seed):
+          tqdm(total=args.scenes, desc="simulating scenes", unit="scene", disable=args.quiet) as bar,
+          contextlib.closing(generate_world(cfg, args.scenes, args.seed, workers=workers)) as scenes):
+        for scene in scenes:
             if args.preview and n_scenes == 0:
                 path = save_preview(scene.frames[len(scene.frames) // 2], Path(args.preview))
                 bar.write(f"preview written to {path}")
@@ -225,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--val-locations", choices=VAL_LOCATIONS, default=None,
                    help="held_out (default): the last scenes are val, in towns no train scene visits; shared: as "
                         "nuScenes, val scenes are other drives through the train towns (the last scene of a town)")
+    # Its own dest: the data-loader --workers of other commands is checked by _check_numbers with another meaning.
+    s.add_argument("--workers", dest="sim_workers", type=int, default=1,
+                   help="simulate scenes in this many processes (0: one per CPU core); the output is the same")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sim)

@@ -199,7 +199,7 @@ def test_cli_sim_streams_scenes_into_a_readable_root(kind: str, synthetic_scenes
                                                      tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     refs: list[weakref.ref] = []
-    monkeypatch.setattr(cli, "generate_world", lambda cfg, n, seed: _tracked(synthetic_scenes[:n], refs))
+    monkeypatch.setattr(cli, "generate_world", lambda cfg, n, seed, workers=1: _tracked(synthetic_scenes[:n], refs))
     out, preview = tmp_path / "root", tmp_path / "preview.png"
     assert cli.main(["sim", "--scenes", "2", "--format", kind, "--out", str(out), "--preview", str(preview),
                      "--quiet"]) == 0
@@ -221,7 +221,7 @@ def test_cli_sim_streams_scenes_into_a_readable_root(kind: str, synthetic_scenes
 def test_cli_preview_alone_keeps_no_scene(synthetic_scenes: list[SceneRecord], tmp_path: Path,
                                           monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     refs: list[weakref.ref] = []
-    monkeypatch.setattr(cli, "generate_world", lambda cfg, n, seed: _tracked(synthetic_scenes[:n], refs))
+    monkeypatch.setattr(cli, "generate_world", lambda cfg, n, seed, workers=1: _tracked(synthetic_scenes[:n], refs))
     assert cli.main(["sim", "--scenes", "2", "--preview", str(tmp_path / "p.png"), "--quiet"]) == 0
     _assert_released(refs)
     assert "2 scenes, 8 keyframes in" in capsys.readouterr().out

@@ -8,6 +8,9 @@ simulation runs at 10 Hz; keyframes (rendered and labelled) are every 0.5 s (2 H
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import signal
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -284,20 +287,90 @@ def val_scenes(cfg: WorldConfig, n_scenes: int) -> set[int]:
     return {lasts[int(k)] for k in np.round(np.linspace(len(lasts) - 1, 0, n_val)).astype(int)}
 
 
-def generate_world(cfg: WorldConfig, n_scenes: int, seed: int) -> Iterator[SceneRecord]:
-    """Yield ``n_scenes`` scenes (one at a time, to bound memory). Locations are shared by consecutive scenes;
-    which scenes are val follows ``cfg.val_locations`` (see ``val_scenes``)."""
-    locations: dict[int, Location] = {}
-    val = val_scenes(cfg, n_scenes)
-    for i in range(n_scenes):
-        loc_id = i // cfg.scenes_per_location
-        if loc_id not in locations:
-            locations.clear()  # one location in memory at a time
-            locations[loc_id] = build_location(f"town-{loc_id:02d}", cfg, np.random.default_rng([seed, loc_id]))
-        split = "val" if i in val else "train"
-        yield simulate_scene(locations[loc_id], cfg, f"scene-{i + 1:04d}", f"town-{loc_id:02d}", split,
-                             seed=int(np.random.default_rng([seed, 1000 + i]).integers(2**31)),
-                             start_us=EPOCH_US + i * 100_000_000)
+def scene_seed(seed: int, i: int) -> int:
+    """The seed that scene i of world ``seed`` is simulated from (recorded in its ``meta``)."""
+    return int(np.random.default_rng([seed, 1000 + i]).integers(2**31))
+
+
+class LocationCache:
+    """The last location built: consecutive scenes share a town, so one slot avoids most rebuilds while memory
+    holds a single town. A location is a function of (cfg, seed, loc_id) only, so a rebuild is identical."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._loc: Location | None = None
+
+    def get(self, cfg: WorldConfig, seed: int, loc_id: int) -> Location:
+        if self._key != (cfg, seed, loc_id):
+            self._key, self._loc = None, None  # drop the old town before building the next
+            self._loc = build_location(f"town-{loc_id:02d}", cfg, np.random.default_rng([seed, loc_id]))
+            self._key = (cfg, seed, loc_id)
+        assert self._loc is not None
+        return self._loc
+
+
+_PROCESS_LOCATIONS = LocationCache()  # in a pool worker: the town of the scene it simulated last
+
+
+def simulate_world_scene(cfg: WorldConfig, n_scenes: int, seed: int, i: int,
+                         locations: LocationCache | None = None) -> SceneRecord:
+    """Scene i of the ``n_scenes``-scene world ``seed``, alone: its town, seed, split and start time depend only
+    on (cfg, n_scenes, seed, i), so any process can simulate any scene. ``locations`` defaults to this process's
+    cache (what a pool worker uses)."""
+    if not 0 <= i < n_scenes:
+        raise IndexError(f"scene {i} of a {n_scenes}-scene world")
+    loc_id = i // cfg.scenes_per_location
+    loc = (_PROCESS_LOCATIONS if locations is None else locations).get(cfg, seed, loc_id)
+    split = "val" if i in val_scenes(cfg, n_scenes) else "train"
+    return simulate_scene(loc, cfg, f"scene-{i + 1:04d}", f"town-{loc_id:02d}", split, seed=scene_seed(seed, i),
+                          start_us=EPOCH_US + i * 100_000_000)
+
+
+def _init_worker() -> None:
+    # The sim's labelling runs torch ops (raycast already pins itself to one thread): with N workers on N cores,
+    # intra-op threads in every worker would oversubscribe the cores. Ctrl-C is the parent's to handle: it
+    # terminates the pool, so a worker must not die of it mid-task first.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def generate_world(cfg: WorldConfig, n_scenes: int, seed: int, workers: int = 1) -> Iterator[SceneRecord]:
+    """Yield ``n_scenes`` scenes in index order (one at a time, to bound memory). Locations are shared by
+    consecutive scenes; which scenes are val follows ``cfg.val_locations`` (see ``val_scenes``).
+
+    ``workers > 1`` simulates scenes in that many spawned processes; the scenes are the same as the serial run's
+    (each is a function of its index, see ``simulate_world_scene``), and they still arrive in order."""
+    val_scenes(cfg, n_scenes)  # an impossible split fails here, before any process starts
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    workers = min(workers, n_scenes)
+    if workers == 1:
+        locations = LocationCache()
+        for i in range(n_scenes):
+            yield simulate_world_scene(cfg, n_scenes, seed, i, locations)
+        return
+    # An ordered map with bounded look-ahead. Pool.imap would queue every task at once and keep finished scenes
+    # until the consumer takes them, so an exporter slower than the workers would let scenes pile up in memory.
+    # Here at most 2 * workers scenes are submitted and not yet yielded: each worker has its next scene queued
+    # while the consumer exports, and memory holds at most 2 * workers scenes (simulating, or finished and waiting
+    # for an earlier one) besides the one being exported. Workers take scenes in index order, so each builds a
+    # town at most once. Spawn, not fork: the parent may have started torch's OpenMP threads, which fork breaks.
+    ctx = multiprocessing.get_context("spawn")
+    pool = ctx.Pool(workers, initializer=_init_worker)
+    try:
+        pending: deque = deque()
+        submitted = 0
+        for _ in range(n_scenes):
+            while submitted < n_scenes and len(pending) < 2 * workers:
+                pending.append(pool.apply_async(simulate_world_scene, (cfg, n_scenes, seed, submitted)))
+                submitted += 1
+            yield pending.popleft().get()  # no local name: the consumer's `del` releases the scene
+        pool.close()
+    finally:
+        pool.terminate()  # on an error or a consumer that stopped early (generator closed), stop the workers
+        pool.join()
 
 
 WORLD_FILE = "driveworld_world.json"  # in an exported root: how its scenes were generated
