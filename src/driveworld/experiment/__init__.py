@@ -6,12 +6,15 @@
     driveworld experiment probe --budget cpu --seeds 3 --out runs/exp       # main's rows, encoders frozen
     driveworld experiment temporal --budget cpu --seeds 3 --out runs/exp    # temporal vs single-frame fine-tuning
     driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
+    driveworld experiment main --budget gpu --seeds 3 --out runs/exp_gpu    # one H100 + 16 cores, minutes
+    driveworld experiment probe --budget gpu --dry-run --out runs/dry       # its path at CI sizes, on a CPU
 
 The three share worlds and the runs they have in common when given the same ``--out``; running a command again
 resumes interrupted runs and skips finished ones, so an experiment can be stopped (Ctrl-C, SIGTERM) and
-continued; ``--report-only`` writes the tables from what has finished so far. Writes ``<experiment>.json``,
-``.md`` (the tables, with the command that made them) and ``.png``. See ``plan`` for the budgets, variants and
-data splits and ``report`` for the tables.
+continued; ``--report-only`` writes the tables from what has finished so far. ``--dry-run`` runs the budget's
+code path (model preset and overrides, report) at smoke sizes (``plan.dry_run``); its report says so. Writes
+``<experiment>.json``, ``.md`` (the tables, with the command that made them) and ``.png``. See ``plan`` for the
+budgets, variants and data splits and ``report`` for the tables.
 """
 
 from __future__ import annotations
@@ -30,7 +33,8 @@ from driveworld.experiment.runner import ExperimentInterrupted, run_experiment
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     try:
-        budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps, args.probe_steps)
+        budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps, args.probe_steps,
+                                dry=args.dry_run)
         result = run_experiment(args.name, budget, list(range(args.seeds)), args.out, report_only=args.report_only)
     except (ConfigError, DataError, FileExistsError) as err:
         print(f"driveworld experiment: error: {err}", file=sys.stderr)
@@ -43,7 +47,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                           *(["--pretrain-steps", str(args.pretrain_steps)] if args.pretrain_steps else []),
                           *(["--finetune-steps", str(args.finetune_steps)] if args.finetune_steps else []),
                           *(["--probe-steps", str(args.probe_steps)] if args.probe_steps else []),
-                          *(["--report-only"] if args.report_only else [])])
+                          *(["--report-only"] if args.report_only else []),
+                          *(["--dry-run"] if args.dry_run else [])])
     paths = write_report(result, Path(args.out), command)
     print(f"[experiment] {args.name}: tables {paths['md']}, results {paths['json']}, plot {paths['png']}")
     print(paths["md"].read_text())
@@ -62,4 +67,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--probe-steps", type=int, default=None, help="override the budget's probe steps (probe)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the tables from the runs finished so far (counts seeds per cell)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="the budget's code path at smoke sizes (CI, on a CPU): its numbers are no results")
     p.set_defaults(func=cmd_experiment)

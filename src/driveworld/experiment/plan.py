@@ -16,7 +16,7 @@ every row is scored on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from driveworld.config import ConfigError
 
@@ -42,7 +42,45 @@ class Budget:
     # heads are not free at the cpu preset: tracking runs the detection head and the temporal fusion on every
     # observed frame, so a probe step costs about half a fine-tuning step.
     probe_steps: int = 0
+    # `driveworld sim --workers`: processes generating the worlds' scenes (1: the command's default, not passed, so
+    # the generation arguments a world.json records stay those of the budgets that predate it)
+    workers: int = 1
+    # a dry run (``dry_run``): the budget's code path at smoke sizes; its report says so and its numbers mean nothing
+    dry_run: bool = False
 
+
+# The `gpu` budget's model: the cpu preset with the objects visible to the network (issue 27's check: at 64 x 176
+# and stride 16 the median car covers half a feature pixel) -- the `small` world's native 128 x 352 images, stride-8
+# features, 0.8 m BEV cells (100 x 100 over the 80 m grid; the decoders' 3 upsamplings from a 13 x 13 seed and the
+# 100 x 100 x 8 occupancy need no other change) -- and 8 loading processes, since one loads a pre-training clip in
+# 0.20 s (a fine-tuning clip in 0.07 s) and a GPU step is about 40 ms.
+GPU_EXTRA = ("model.image_size=[128,352]", "model.encoder.stride=8", "model.grid.nx=100", "model.grid.ny=100",
+             "data.num_workers=8")
+# The `gpu` budget's sizes: an ESTIMATE for one H100 with 16 cores, not yet checked on one (docs/results.md says when
+# it is). Counted on a CPU at these settings (torch.utils.flop_counter; aten ops by a dispatch-mode counter), one
+# clip a step:
+#   pre-training (DriveWorld) 476 GFLOP forward + backward, 5,231 ops; single-frame occupancy 410 GFLOP;
+#   fine-tuning (all tasks) 496 GFLOP, 3,095 ops, of which the encoder's forward over T = 4 frames is 132 GFLOP /
+#   222 ops; a probe step (the heads on cached features: fine-tuning less 3x the encoder's forward) about 100 GFLOP
+#   and 2,400 ops.
+# Assuming 40 TFLOP/s sustained (bf16 autocast, train.amp=auto, or TF32: 4-8 % of the H100's dense peaks) the FLOPs
+# take 10-12 ms, but eager PyTorch spends about 7 us of launch and dispatch per op, so these steps are launch-bound:
+# pre-training 5,231 x 7 us = 37 ms -> 40 ms a step, fine-tuning 22 ms -> 25 ms, probe 17 ms -> 20 ms.
+# World generation: a `small` scene took 18.8 s on one core (3 scenes of one town in 56.5 s), so 16 processes make
+# the 48-scene pre-training world in 3 x 19 = 56 s and the 16-scene fine-tuning world in 19 s, plus 2 x 12 s of
+# interpreter start-up and `prepare` (0.1 s a scene): 99 s. Fixed costs per run (loader start, model build, the
+# val pass and the nuScenes metrics of 52 val clips, checkpoints): about 10 s; a 4 s drive of one val scene: about
+# 10 s (3.4 s set-up, 5.3 s rendering and physics, 8 plans of about 0.1 s on 16 threads).
+# main: 99 s worlds + 2 x (600 x 40 ms + 10 s) + 12 x (160 x 25 ms + 10 s) + 12 x 10 s drives + 10 s report
+#   = 99 + 68 + 168 + 120 + 10 = 465 s (7.8 min).
+# probe: 99 + 68 + 3 feature caches x 20 s (208 clips loaded at 0.07 s, encoded at about 5 ms) + 9 x (800 x 20 ms
+#   + 8 s) = 99 + 68 + 60 + 216 + 10 = 453 s.  scale: 99 + 68 + 15 x 14 s + 10 = 387 s.  temporal: 31 s (the
+#   fine-tuning world alone) + 6 x 14 s + 10 = 125 s.  ablation: 99 + 5 x 34 s + 18 x 14 s + 10 = 531 s (8.9 min,
+#   over) alone, 300 s more after main in the same --out (the worlds, the DriveWorld pre-training and scratch's
+#   fine-tunings are shared).
+# The probe's feature cache (probe.CACHE_MB) bounds the fine-tuning world: 4 frames x 64 x 100 x 100 fp32 = 10 MB a
+# clip, 13 clips a 20-keyframe scene, so 16 scenes (208 clips) take 2.1 GB and 32 would exceed 4 GB.
+PRE_GPU, FT_GPU, PROBE_GPU = 600, 160, 800
 
 BUDGETS: dict[str, Budget] = {
     # CI: checks the machinery only (a few minutes on 2 cores).
@@ -53,7 +91,18 @@ BUDGETS: dict[str, Budget] = {
     # scenes (20 keyframes each); main = 2 pre-trainings + 12 fine-tunings.
     "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=100,
                   eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=400),
+    # One H100 + 16 cores, at most 8 minutes an experiment (main, scale, probe, temporal; see above for ablation),
+    # on worlds 4x (pre-training) and 2x (fine-tuning) the cpu budget's; train.device stays auto (cuda).
+    "gpu": Budget("cpu", "small", pretrain_scenes=48, finetune_scenes=16, pretrain_steps=PRE_GPU,
+                  finetune_steps=FT_GPU, eval_clips=32, extra=GPU_EXTRA, drive_scenes=1,
+                  drive_horizon_s=4.0, probe_steps=PROBE_GPU, workers=16),
 }
+
+# The dry run of a budget (``--dry-run``): CI sizes, so that a CPU runs its path in a minute or two. The `tiny` world
+# renders in half the time of a `small` one; the loader resizes its images to the model's image_size. 8 keyframes:
+# one clip of the cpu preset's T + L = 8 a scene; 3 fine-tuning scenes: one of them val.
+DRY_RUN = {"world_preset": "tiny", "pretrain_scenes": 2, "finetune_scenes": 3, "pretrain_steps": 1,
+           "finetune_steps": 1, "probe_steps": 2, "eval_clips": 1, "keyframes": 8, "workers": 1}
 
 WORLD_SEEDS = {"pretrain": 101, "finetune": 202}  # different seeds: different towns, traffic and routes
 
@@ -140,12 +189,22 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
 }
 
 
+def dry_run(b: Budget) -> Budget:
+    """``b``'s code path -- its model preset, ``extra`` overrides (one loading process) and report -- at the sizes
+    of ``DRY_RUN`` (one drive of 1 s where ``b`` drives), marked ``dry_run``. Its worlds' generation arguments and its
+    runs' step counts differ from ``b``'s, so a real run in the same ``--out`` refuses its worlds (``runner.
+    ensure_world``) rather than reusing them."""
+    extra = tuple("data.num_workers=1" if e.startswith("data.num_workers=") else e for e in b.extra)
+    return replace(b, **DRY_RUN, extra=extra, drive_scenes=min(b.drive_scenes, 1), drive_horizon_s=1.0, dry_run=True)
+
+
 def resolve_budget(name: str, pretrain_steps: int | None = None, finetune_steps: int | None = None,
-                   probe_steps: int | None = None) -> Budget:
-    """The named budget with optional step overrides (a stated smaller budget for a long table)."""
+                   probe_steps: int | None = None, dry: bool = False) -> Budget:
+    """The named budget (``dry``: its dry run) with optional step overrides (a stated smaller budget for a long
+    table)."""
     if name not in BUDGETS:
         raise ConfigError(f"unknown budget {name!r}; choose from {sorted(BUDGETS)}")
-    b = BUDGETS[name]
+    b = dry_run(BUDGETS[name]) if dry else BUDGETS[name]
     steps = {"pretrain_steps": pretrain_steps, "finetune_steps": finetune_steps, "probe_steps": probe_steps}
     for key, value in steps.items():
         if value is not None and value < 1:

@@ -286,9 +286,12 @@ def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
     heads = f"{b['probe_steps']} probe steps" if name == "probe" else f"{b['finetune_steps']} fine-tuning steps"
-    head = (f"# Experiment `{name}`, budget: `{b['model_preset']}` model preset, {b['pretrain_steps']} "
+    dry = " (DRY RUN)" if b.get("dry_run") else ""
+    head = (f"# Experiment `{name}`{dry}, budget: `{b['model_preset']}` model preset, {b['pretrain_steps']} "
             f"pre-training and {heads}, fine-tuning seeds {seeds}\n\n"
-            f"```bash\n{command}\n```\n\nData (pre-training runs use seed 0; each fine-tuning seed also picks "
+            + ("**Dry run** (`--dry-run`): the budget's code path at smoke sizes, a check of the machinery; its "
+               "numbers are no results.\n\n" if dry else "")
+            + f"```bash\n{command}\n```\n\nData (pre-training runs use seed 0; each fine-tuning seed also picks "
             f"the kept scenes of a fraction < 1):\n\n{sizes_text(result)}\n")
     where = machines_text(result)
     head += f"\n{where}" if where else ""
@@ -321,7 +324,8 @@ def plot(result: dict, out_png: Path) -> Path:
             ax.plot(np.full(len(values), j), values, "k.", markersize=4)
         ax.set_xticks(range(len(labels)), labels, rotation=35, ha="right", fontsize=7)
         ax.set_title(_HEADER.get(key, key), fontsize=9)
-    fig.suptitle(f"experiment {result['experiment']}: mean ± std over seeds", fontsize=10)
+    dry = " (DRY RUN: no results)" if result["budget"].get("dry_run") else ""
+    fig.suptitle(f"experiment {result['experiment']}{dry}: mean ± std over seeds", fontsize=10)
     atomic_write(out_png, _png_bytes(fig))
     return out_png
 

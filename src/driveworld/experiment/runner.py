@@ -59,6 +59,8 @@ def world_args(budget: Budget, which: str, root: Path) -> list[str]:
             "--out", str(root), "--overwrite", "--quiet"]
     if budget.keyframes is not None:
         args += ["--keyframes", str(budget.keyframes)]
+    if budget.workers != 1:  # only then: the worlds of budgets without workers keep their recorded arguments
+        args += ["--workers", str(budget.workers)]
     return args
 
 
