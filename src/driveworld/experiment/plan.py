@@ -49,13 +49,15 @@ class Budget:
     dry_run: bool = False
 
 
-# The `gpu` budget's model: the cpu preset with the objects visible to the network (issue 27's check: at 64 x 176
-# and stride 16 the median car covers half a feature pixel) -- the `small` world's native 128 x 352 images, stride-8
-# features, 0.8 m BEV cells (100 x 100 over the 80 m grid; the decoders' 3 upsamplings from a 13 x 13 seed and the
-# 100 x 100 x 8 occupancy need no other change) -- and 8 loading processes, since one loads a pre-training clip in
-# 0.20 s (a fine-tuning clip in 0.07 s) and a GPU step is about 40 ms.
-GPU_EXTRA = ("model.image_size=[128,352]", "model.encoder.stride=8", "model.grid.nx=100", "model.grid.ny=100",
-             "data.num_workers=8")
+# VISIBLE: the cpu preset with the objects visible to the network (at 64 x 176 and stride 16 the median car, 35-38 m
+# away, covers half a feature pixel): the `small` world's native 128 x 352 images, stride-8 features, 0.8 m BEV
+# cells (100 x 100 over the 80 m grid; the decoders' 3 upsamplings from a 13 x 13 seed and the 100 x 100 x 8
+# occupancy need no other change). A fine-tuning step costs about 2.7x the cpu preset's on a CPU (docs/results.md,
+# detection against fine-tuning data), so the cpu budget keeps the cpu preset and the gpu budget takes these,
+# with 8 loading processes, since one loads a pre-training clip in 0.20 s (a fine-tuning clip in 0.07 s) and a GPU
+# step is about 40 ms.
+VISIBLE = ("model.image_size=[128,352]", "model.encoder.stride=8", "model.grid.nx=100", "model.grid.ny=100")
+GPU_EXTRA = (*VISIBLE, "data.num_workers=8")
 # The `gpu` budget's sizes: an ESTIMATE for one H100 with 16 cores, not yet checked on one (docs/results.md says when
 # it is). Counted on a CPU at these settings (torch.utils.flop_counter; aten ops by a dispatch-mode counter), one
 # clip a step:
