@@ -77,6 +77,11 @@ def downstream_dataset(cfg: RunConfig, split: str) -> Dataset:
     return dataset
 
 
+def kept_scenes(fraction: float, scenes: int) -> int:
+    """How many of ``scenes`` a ``fraction`` keeps (``keep_fraction``): at least one, rounded up."""
+    return max(1, math.ceil(fraction * scenes))
+
+
 def keep_fraction(dataset, fraction: float, seed: int) -> None:
     """Keep the clips of a seeded ``fraction`` of the dataset's scenes (whole scenes: clips of one scene overlap,
     so splitting inside a scene would leak). At least one scene is kept."""
@@ -84,7 +89,7 @@ def keep_fraction(dataset, fraction: float, seed: int) -> None:
         raise ConfigError(f"downstream.fraction must be in (0, 1], got {fraction}")
     scene_of = dataset.index.arrays["scene"]
     scenes = sorted({int(scene_of[c]) for c in dataset.clips})
-    n = max(1, math.ceil(fraction * len(scenes)))
+    n = kept_scenes(fraction, len(scenes))
     kept = {scenes[i] for i in np.random.default_rng(seed).permutation(len(scenes))[:n]}
     dataset.clips = [c for c in dataset.clips if int(scene_of[c]) in kept]
     log.info("fine-tuning on %d of %d train scenes (fraction %.2f): %d clips", n, len(scenes), fraction,

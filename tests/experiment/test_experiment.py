@@ -82,10 +82,13 @@ def test_scale_shares_the_common_runs_and_adds_the_rest(smoke_out, capsys):
                  str(smoke_out)]) == 0
     printed = capsys.readouterr().out
     assert "pre-training driveworld_half_p3" in printed and "pre-training driveworld_p3 " not in printed
+    assert "pre-training driveworld_quarter_p3" in printed
     result = json.loads((smoke_out / "scale.json").read_text())
     fractions = [(r["pretrain_fraction"], r["finetune_fraction"]) for r in result["rows"]]
-    assert fractions == [(0.0, 1.0), (0.0, 0.75), (0.5, 1.0), (1.0, 0.75), (1.0, 1.0)]
-    assert "| 50% | 100% |" in (smoke_out / "scale.md").read_text()
+    assert fractions == [(0.0, 1.0), (0.0, 0.75), (0.25, 1.0), (0.5, 1.0), (1.0, 0.75), (1.0, 1.0)]
+    # each share with the scenes it keeps of its world's train split
+    pre, ft = result["sizes"]["pretrain"]["scenes"], result["sizes"]["finetune"]["scenes"]
+    assert f"| 50% ({math.ceil(pre / 2)} scenes) | 100% ({ft} scenes) |" in (smoke_out / "scale.md").read_text()
 
 
 def test_report_only_runs_nothing_and_counts_the_seeds_it_has(smoke_out, capsys):
@@ -213,7 +216,17 @@ def test_tables_report_mean_and_sample_std_and_dash_for_missing():
 def test_report_files_are_written(tmp_path):
     paths = report.write_report(_fake({"scratch": [0.1, 0.2], "driveworld": [0.3]}, "scale"), tmp_path, "cmd")
     assert json.loads(paths["json"].read_text())["command"] == "cmd"
-    assert "| 100% | 75% |" in paths["md"].read_text() and paths["png"].stat().st_size > 0
+    assert "| 100% (? scenes) | 75% (? scenes) |" in paths["md"].read_text() and paths["png"].stat().st_size > 0
+
+
+def test_the_scale_table_counts_the_scenes_each_share_keeps():
+    result = _fake({"scratch": [0.1], "driveworld_quarter": [0.2], "driveworld_ft75": [0.3]}, "scale")
+    result["sizes"] = {"pretrain": {"scenes": 36}, "finetune": {"scenes": 6}}
+    lines = report.scale_table(result).splitlines()
+    assert lines[0].startswith("| Pre-train | Fine-tune |")
+    assert lines[2].startswith("| 0% (0 scenes) | 100% (6 scenes) | 0.100 ± 0.000 |")
+    assert lines[4].startswith("| 25% (9 scenes) | 100% (6 scenes) | 0.200 ± 0.000 |")
+    assert lines[6].startswith("| 100% (36 scenes) | 75% (5 scenes) | 0.300 ± 0.000 |")
 
 
 def test_temporal_compares_single_frame_and_temporal_fine_tuning_without_a_pretraining_world(tmp_path):

@@ -144,6 +144,7 @@ SSP = Pretraining("mssm_ssp", model=("model.dmb=false", "model.mln=false", _NO_P
 SSP_DMB = Pretraining("mssm_ssp_dmb", model=("model.mln=false", _NO_PROMPT))
 SSP_DMB_MLN = Pretraining("mssm_ssp_dmb_mln", model=(_NO_PROMPT,))
 HALF = Pretraining("driveworld_half", fraction=0.5)
+QUARTER = Pretraining("driveworld_quarter", fraction=0.25)
 
 EXPERIMENTS: dict[str, tuple[Row, ...]] = {
     # Tabs. 3-8: no pre-training, single-frame 3D occupancy pre-training (OccNet-style), DriveWorld; and
@@ -164,10 +165,12 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("mssm_ssp_dmb_mln", "MSSM: SSP + DMB + MLN", SSP_DMB_MLN, flags=(False, True, True, True, False)),
         Row("driveworld", "MSSM: SSP + DMB + MLN + Task Prompt", FULL, flags=(False, True, True, True, True)),
     ),
-    # Tab. 2 (pre-train %, fine-tune %), plus 0 % / 75 % to read the "75 % matches 100 %" claim both ways.
+    # Tab. 2 (pre-train %, fine-tune %), plus 0 % / 75 % to read the "75 % matches 100 %" claim both ways, and 25 % so
+    # that the pre-training data is an axis of three points (the report gives each row's scene counts).
     "scale": (
         Row("scratch", "0 / 100", None),
         Row("scratch_ft75", "0 / 75", None, finetune_fraction=0.75),
+        Row("driveworld_quarter", "25 / 100", QUARTER),
         Row("driveworld_half", "50 / 100", HALF),
         Row("driveworld_ft75", "100 / 75", FULL, finetune_fraction=0.75),
         Row("driveworld", "100 / 100", FULL),

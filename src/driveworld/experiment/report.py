@@ -127,8 +127,19 @@ def ablation_table(result: dict) -> str:
 
 
 def scale_table(result: dict) -> str:
+    """Tab. 2's two data axes, as shares and as the scenes they keep of each world's train split
+    (``finetune.kept_scenes``; "?" where the report has no size of that world)."""
+    from driveworld.finetune import kept_scenes
+
+    sizes = result.get("sizes", {})
+
+    def share(fraction: float, world: str) -> str:
+        n = sizes.get(world, {}).get("scenes")
+        scenes = 0 if fraction == 0 else kept_scenes(fraction, n) if isinstance(n, int) else "?"
+        return f"{fraction:.0%} ({scenes} scenes)"
+
     header = ["Pre-train", "Fine-tune", *(_HEADER[k] for k in SCALE)]
-    lines = [[f"{r['pretrain_fraction']:.0%}", f"{r['finetune_fraction']:.0%}",
+    lines = [[share(r["pretrain_fraction"], "pretrain"), share(r["finetune_fraction"], "finetune"),
               *(row_cell(r, k) for k in SCALE)] for r in result["rows"]]
     return _table(header, lines)
 
