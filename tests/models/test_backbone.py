@@ -63,3 +63,22 @@ def test_neck_fuses_to_the_requested_stride():
     assert out.shape == (2, 24, 4, 11)
     with pytest.raises(ValueError):
         FPNNeck(backbone.out_channels, backbone.out_strides, 24, out_stride=4)
+
+
+def test_channels_last_activations_keep_values_and_a_contiguous_state_dict():
+    torch.manual_seed(0)
+    net = ResNetBackbone(18, out_stages=(2, 3, 4))
+    x = torch.randn(2, 3, 64, 96)
+    assert net.channels_last  # the default: NHWC activations
+    fast = net(x)
+    assert fast[0].is_contiguous(memory_format=torch.channels_last)
+    net.channels_last = False
+    plain = net(x)
+    assert plain[0].is_contiguous()
+    for a, b in zip(fast, plain, strict=True):
+        assert a.shape == b.shape and torch.allclose(a, b, rtol=1e-4, atol=1e-4)
+    # the weights stay in their layout, so safetensors (which refuses strided tensors) saves the state dict as is
+    assert all(t.is_contiguous() for t in net.state_dict().values())
+    loss = fast[-1].square().mean()
+    loss.backward()
+    assert all(p.grad.is_contiguous() for p in net.parameters() if p.grad is not None)

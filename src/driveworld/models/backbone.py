@@ -119,6 +119,11 @@ class ResNetBackbone(nn.Module):
                                        dcn=stage in dcn_stages, caffe=style == "caffe")
             self.add_module(f"layer{stage}", layer)
             stage_channels.append(in_ch)
+        # Activations in channels-last (NHWC) layout: a CPU ResNet-18 forward + backward at the cpu preset's shapes
+        # is about 1.25x faster in it, to float rounding the same values. The weights stay contiguous, so state
+        # dicts, checkpoints and exports keep their layout (safetensors refuses non-contiguous tensors) and the
+        # weight gradients stay contiguous too (what DDP's buckets expect).
+        self.channels_last = True
         self.out_channels = [stage_channels[s - 1] for s in self.out_stages]
         self.out_strides = [2 ** (s + 1) for s in self.out_stages]
         for name, m in self.named_modules():
@@ -159,6 +164,8 @@ class ResNetBackbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.normalise_input(x)
+        if self.channels_last:  # NHWC activations: oneDNN's convolutions run faster on them (docs/benchmarks.md)
+            x = x.contiguous(memory_format=torch.channels_last)
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         feats = []
         for stage in range(1, max(self.out_stages) + 1):
