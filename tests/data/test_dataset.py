@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from driveworld import keys
 from driveworld.classes import CAMERAS, NUSC_DETECTION_CLASSES, OCC
@@ -66,6 +67,19 @@ def test_every_key_has_its_shape_and_dtype(world, fmt):
     mask = clip[keys.AGENT_FUTURE_MASK][:, 0]
     step = clip[keys.AGENT_FUTURE][mask, 0] - clip[keys.BOXES][T - 1, mask, :2]
     assert mask.any() and step.norm(dim=-1).max() < 10.0
+
+
+def test_images_are_the_camera_files_normalised(world):
+    # Values, not just shapes: each camera slot holds its own file, (pixel / 255 - mean) / std, channel-first.
+    ds = ClipDataset(world.nus_index, T=T, L=L, occupancy=False)
+    clip, start = ds[1], ds.clips[1]
+    mean, std = np.array(keys.IMAGE_MEAN)[:, None, None], np.array(keys.IMAGE_STD)[:, None, None]
+    for t in (0, T - 1):
+        sample = ds.index.samples[start + t]
+        for n in (0, 3, 5):
+            rgb = np.asarray(Image.open(ds.root / sample["cams"][n]).convert("RGB"), dtype=np.float64)
+            ref = (rgb.transpose(2, 0, 1) / 255.0 - mean) / std
+            assert np.abs(clip[keys.IMAGES][t, n].numpy() - ref).max() < 1e-5, (t, n)
 
 
 def test_projected_box_centres_land_on_their_class_in_the_render(world):

@@ -67,3 +67,26 @@ def test_apply_composes_resize_crop_flip_consistently_and_is_seeded():
     src = np.asarray(image(), dtype=np.float32) / 255
     jittered = color_jitter(src, np.random.default_rng(1))
     assert np.array_equal(jittered, color_jitter(src, np.random.default_rng(1))) and not np.allclose(jittered, src)
+
+
+def test_color_jitter_is_the_textbook_blend_in_float32_and_leaves_its_input():
+    # Reference in float64, drawing the same factors and order: brightness scales, contrast blends with the
+    # mean grey, saturation with each pixel's grey (ITU-R 601 weights), clipped to [0, 1] after every step.
+    src = np.asarray(image(), dtype=np.float32) / 255
+    before = src.copy()
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        factors = rng.uniform([0.8, 0.8, 0.8], [1.2, 1.2, 1.2])
+        ref = src.astype(np.float64)
+        for op in rng.permutation(3):
+            grey = ref @ np.array([0.299, 0.587, 0.114])
+            if op == 0:
+                ref = ref * factors[0]
+            else:
+                g = grey.mean() if op == 1 else grey[..., None]
+                ref = (ref - g) * factors[op] + g
+            ref = np.clip(ref, 0.0, 1.0)
+        out = color_jitter(src, np.random.default_rng(seed))
+        assert out.shape == src.shape and out.dtype == np.float32
+        assert np.abs(out - ref).max() < 1e-5, seed
+    assert np.array_equal(src, before)

@@ -59,12 +59,10 @@ from driveworld.data.cache import DEFAULT_MB, LabelCache
 from driveworld.data.index import RIGID_TOL, ClipIndex, rigid_deviation
 from driveworld.data.maps import DEFAULT_RANGE, map_source, rasterizer
 from driveworld.data.occupancy import OCC_READERS, OccLabels, resample
-from driveworld.data.transforms import ImageAug, apply
+from driveworld.data.transforms import ImageAug, apply, normalise
 
 log = logging.getLogger(__name__)
 FUTURE_STEPS = 6  # 3 s at 2 Hz, the planning / motion-forecasting horizon
-_MEAN = np.array(keys.IMAGE_MEAN, dtype=np.float32)
-_STD = np.array(keys.IMAGE_STD, dtype=np.float32)
 
 
 def _check_size(image: Image.Image, expected: list[int] | None, path: Path, channel: str, token: str) -> None:
@@ -255,28 +253,29 @@ class ClipDataset(Dataset):
     def _images(self, frames: np.ndarray, augs: list[ImageAug]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(T, N, 3, H, W) normalised images with their (T, N, 3, 3) intrinsics and (T, N, 4, 4) cam2ego."""
         a = self.index.arrays
-        images, ks, extrinsics = [], [], []
-        for f in frames:
+        images: np.ndarray | None = None  # filled in place, image by image: no per-image temporaries, no stack copy
+        ks, extrinsics = [], []
+        for t, f in enumerate(frames):
             sample = self.index.samples[int(f)]
-            row_img, row_k, row_e = [], [], []
-            for aug, c, channel in zip(augs, self._columns, self.cameras, strict=True):
+            row_k, row_e = [], []
+            for n, (aug, c, channel) in enumerate(zip(augs, self._columns, self.cameras, strict=True)):
                 image = self._read_image(self.root / sample["cams"][c], channel, sample["token"])
                 _check_size(image, (sample.get("sizes") or [None] * (c + 1))[c], self.root / sample["cams"][c],
                             channel, sample["token"])
                 size = self.image_size or (image.size[1], image.size[0])
                 pixels, k, e = apply(image, a["intrinsics"][f, c], a["cam2ego"][f, c], size, aug)
-                row_img.append(((pixels - _MEAN) / _STD).transpose(2, 0, 1))
+                if images is None:
+                    images = np.empty((len(frames), len(augs), 3, *pixels.shape[:2]), dtype=np.float32)
+                elif pixels.shape[:2] != images.shape[-2:]:
+                    raise DataError(f"clip at sample {self.index.samples[int(frames[0])]['token']}: camera images "
+                                    "differ in size; pass image_size=(H, W)")
+                normalise(pixels, out=images[t, n])
                 row_k.append(k)
                 row_e.append(e)
-            images.append(row_img)
             ks.append(row_k)
             extrinsics.append(row_e)
-        try:
-            stacked = np.asarray(images, dtype=np.float32)
-        except ValueError:
-            raise DataError(f"clip at sample {self.index.samples[int(frames[0])]['token']}: camera images differ "
-                            "in size; pass image_size=(H, W)") from None
-        return stacked, np.asarray(ks), np.asarray(extrinsics)
+        assert images is not None  # T >= 1 and at least one camera (checked in __init__)
+        return images, np.asarray(ks), np.asarray(extrinsics)
 
     @staticmethod
     def _read_image(path: Path, channel: str, token: str) -> Image.Image:

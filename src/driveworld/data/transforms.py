@@ -24,7 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from driveworld import keys
+
 MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # ITU-R 601 grey
+_MEAN = np.array(keys.IMAGE_MEAN, dtype=np.float32)[:, None, None]
+_STD = np.array(keys.IMAGE_STD, dtype=np.float32)[:, None, None]
 
 
 def resize(image: Image.Image, intrinsic: np.ndarray, size_wh: tuple[int, int]) -> tuple[Image.Image, np.ndarray]:
@@ -58,19 +63,24 @@ def hflip(image: Image.Image, intrinsic: np.ndarray, cam2ego: np.ndarray
 
 def color_jitter(image: np.ndarray, rng: np.random.Generator, brightness: float = 0.2, contrast: float = 0.2,
                  saturation: float = 0.2) -> np.ndarray:
-    """(H, W, 3) float in [0, 1] -> jittered copy in [0, 1]; factors uniform in [1 - s, 1 + s], random order."""
+    """(H, W, 3) float in [0, 1] -> jittered copy in [0, 1]; factors uniform in [1 - s, 1 + s], random order.
+
+    The copy is stored channel-first (the result is a (H, W, 3) view of a (3, H, W) array): the per-pixel grey
+    then broadcasts over contiguous planes, several times faster than over the last axis of size 3."""
     factors = rng.uniform(1 - np.array([brightness, contrast, saturation]), 1 + np.array([brightness, contrast,
                                                                                           saturation]))
-    out = np.asarray(image, dtype=np.float32)
+    planes = np.array(np.asarray(image).transpose(2, 0, 1), dtype=np.float32, order="C")  # (3, H, W), the one copy
+    out = planes.transpose(1, 2, 0)
     for op in rng.permutation(3):
-        grey = out @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
         if op == 0:
-            out = out * factors[0]
-        elif op == 1:
-            out = (out - grey.mean()) * factors[1] + grey.mean()
-        else:
-            out = (out - grey[..., None]) * factors[2] + grey[..., None]
-        out = np.clip(out, 0.0, 1.0)
+            planes *= factors[0]
+        else:  # contrast blends towards the mean grey level, saturation towards each pixel's grey
+            grey = out @ _LUMA  # (H, W)
+            grey = grey.mean() if op == 1 else grey
+            planes -= grey
+            planes *= factors[op]
+            planes += grey
+        np.clip(planes, 0.0, 1.0, out=planes)
     return out
 
 
@@ -96,9 +106,9 @@ def apply(image: Image.Image, intrinsic: np.ndarray, cam2ego: np.ndarray, out_hw
           aug: ImageAug = ImageAug()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit ``image`` to ``out_hw``: resize to cover it (times ``aug.scale``), crop, maybe flip, maybe jitter.
 
-    Returns the (H, W, 3) float32 image in [0, 1], intrinsic (3, 3) and cam2ego (4, 4) float64 for it. Without
-    augmentation an image of the right aspect ratio is only resized; otherwise the crop keeps the bottom of
-    the image (the road), as BEVDet-style loaders do.
+    Returns the (H, W, 3) float32 image in [0, 1] (a view of a channel-first array), intrinsic (3, 3) and
+    cam2ego (4, 4) float64 for it. Without augmentation an image of the right aspect ratio is only resized;
+    otherwise the crop keeps the bottom of the image (the road), as BEVDet-style loaders do.
     """
     out_h, out_w = out_hw
     w, h = image.size
@@ -110,7 +120,20 @@ def apply(image: Image.Image, intrinsic: np.ndarray, cam2ego: np.ndarray, out_hw
     cam2ego = np.asarray(cam2ego, dtype=np.float64)
     if aug.flip:
         image, k, cam2ego = hflip(image, k, cam2ego)
-    pixels = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    rgb = np.asarray(image if image.mode == "RGB" else image.convert("RGB"))  # (H, W, 3) uint8
+    planes = np.array(rgb.transpose(2, 0, 1), dtype=np.float32, order="C")  # stored (3, H, W), as the network reads
+    planes /= 255.0
+    pixels = planes.transpose(1, 2, 0)
     if aug.jitter_seed is not None:
         pixels = color_jitter(pixels, np.random.default_rng(aug.jitter_seed))
     return pixels, k, cam2ego
+
+
+def normalise(pixels: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) float image in [0, 1] (``apply``'s) -> (3, H, W) float32 ``(pixel - IMAGE_MEAN) / IMAGE_STD``,
+    written into ``out`` (a (3, H, W) float32 slot, e.g. of a clip's image array) where given."""
+    chw = pixels.transpose(2, 0, 1)
+    if out is None:
+        out = np.empty(chw.shape, dtype=np.float32)
+    np.subtract(chw, _MEAN, out=out)
+    return np.divide(out, _STD, out=out)

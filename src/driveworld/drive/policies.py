@@ -214,14 +214,13 @@ class FineTunedPolicy:
     def _frame(self, obs: Observation) -> tuple:
         from PIL import Image
 
-        from driveworld.data.dataset import _MEAN, _STD
-        from driveworld.data.transforms import apply
+        from driveworld.data.transforms import apply, normalise
 
         imgs, ks, es = [], [], []
         for c in self.columns:
             calib = self.scene.cameras[c]
             px, k, e = apply(Image.fromarray(obs.images[c]), calib.intrinsic, calib.sensor2ego, self.size)
-            imgs.append(((px - _MEAN) / _STD).transpose(2, 0, 1))
+            imgs.append(normalise(px))
             ks.append(k)
             es.append(e)
         st = obs.status[-1]
