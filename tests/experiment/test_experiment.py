@@ -274,3 +274,40 @@ def test_probe_trains_heads_on_each_rows_frozen_cached_encoder(smoke_out, capsys
     md = (smoke_out / "probe.md").read_text()
     assert "| Random frozen encoder |" in md and "driveworld experiment probe --budget smoke --seeds 2" in md
     assert f"{SMOKE.probe_steps} probe steps" in md
+
+
+def test_probe_ablation_probes_tab1s_pretrainings_and_shares_the_probe_rows():
+    rows = EXPERIMENTS["probe_ablation"]
+    ablation = [r for r in EXPERIMENTS["ablation"] if r.pretraining is not None]
+    assert rows[0].pretraining is None and [r.pretraining for r in rows[1:]] == [r.pretraining for r in ablation]
+    assert [r.flags for r in rows[1:]] == [r.flags for r in ablation]
+    probe = {r.name: plan.probe_dir_name(r, SMOKE, 0) for r in EXPERIMENTS["probe"]}
+    mine = {r.name: plan.probe_dir_name(r, SMOKE, 0) for r in rows}
+    assert mine["scratch"] == probe["scratch"] and mine["driveworld"] == probe["driveworld"]  # the same runs
+
+
+def test_ablation_verdicts_read_tab1_row_by_row_and_against_the_random_encoder():
+    result = _fake({"scratch": [0.10, 0.11, 0.12], "rssm": [0.20, 0.21, 0.22], "mssm_ssp": [0.30, 0.31, 0.32],
+                    "mssm_ssp_dmb": [0.30, 0.35, 0.40], "mssm_ssp_dmb_mln": [0.31, 0.32, 0.33],
+                    "driveworld": [0.50, 0.51]}, "probe_ablation")
+    text = report.ablation_verdicts(result)
+    (line,) = [x for x in text.splitlines() if x.startswith("- detection, mAP")]  # NDS is NaN: no line of its own
+    parts = line.split(": ", 1)[1].split("; ")
+    assert parts[0].startswith("MSSM: SSP vs RSSM: yes (0.100 against 2 std = 0.020)")
+    assert parts[1].startswith("MSSM: SSP + DMB vs MSSM: SSP: no (0.040 against 2 std = 0.100)")
+    assert parts[-1].startswith("MSSM: SSP + DMB + MLN + Task Prompt vs Random frozen encoder: yes (0.395")
+    assert len(parts) == 5
+    assert report.ablation_verdicts(_fake({}, "probe_ablation")) == ""
+
+
+def test_probe_ablation_report_only_runs_nothing_and_writes_tab1s_layout(smoke_out, capsys):
+    before = sorted(p.name for p in (smoke_out / "pretrain").iterdir())
+    assert main(["--threads", "1", "experiment", "probe_ablation", "--budget", "smoke", "--seeds", "2", "--out",
+                 str(smoke_out), "--report-only"]) == 0
+    assert sorted(p.name for p in (smoke_out / "pretrain").iterdir()) == before
+    assert "[experiment] probing" not in capsys.readouterr().out
+    result = json.loads((smoke_out / "probe_ablation.json").read_text())
+    assert [r["name"] for r in result["rows"]] == [r.name for r in EXPERIMENTS["probe_ablation"]]
+    md = (smoke_out / "probe_ablation.md").read_text()
+    assert "| RSSM | SSP | DMB | MLN | Task Prompt | mAP↑ |" in md and f"{SMOKE.probe_steps} probe steps" in md
+    assert "| Random frozen encoder |" in md

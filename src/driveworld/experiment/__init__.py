@@ -1,9 +1,11 @@
-"""``driveworld experiment {main,ablation,scale,probe,temporal}``: the paper's relative claims, on the embedded world.
+"""``driveworld experiment {main,ablation,scale,probe,probe_ablation,temporal}``: the paper's relative claims, on
+the embedded world.
 
     driveworld experiment main --budget cpu --seeds 3 --out runs/exp        # Tabs. 3-8: scratch / 3D occ / DriveWorld
     driveworld experiment ablation --budget cpu --seeds 3 --out runs/exp    # Tab. 1
     driveworld experiment scale --budget cpu --seeds 3 --out runs/exp       # Tab. 2
     driveworld experiment probe --budget cpu --seeds 3 --out runs/exp       # main's rows, encoders frozen
+    driveworld experiment probe_ablation --budget cpu --seeds 3 --out runs/exp   # Tab. 1's rows, encoders frozen
     driveworld experiment temporal --budget cpu --seeds 3 --out runs/exp    # temporal vs single-frame fine-tuning
     driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
     driveworld experiment main --budget gpu --seeds 3 --out runs/exp_gpu    # one H100 + 16 cores, minutes

@@ -146,6 +146,17 @@ SSP_DMB_MLN = Pretraining("mssm_ssp_dmb_mln", model=(_NO_PROMPT,))
 HALF = Pretraining("driveworld_half", fraction=0.5)
 QUARTER = Pretraining("driveworld_quarter", fraction=0.25)
 
+_ABLATION = (  # Tab. 1, top to bottom
+    Row("scratch", "No pre-training", None),
+    Row("rssm", "RSSM", RSSM, flags=(True, False, False, False, False)),
+    Row("mssm_ssp", "MSSM: SSP", SSP, flags=(False, True, False, False, False)),
+    Row("mssm_ssp_dmb", "MSSM: SSP + DMB", SSP_DMB, flags=(False, True, True, False, False)),
+    Row("mssm_ssp_dmb_mln", "MSSM: SSP + DMB + MLN", SSP_DMB_MLN, flags=(False, True, True, True, False)),
+    Row("driveworld", "MSSM: SSP + DMB + MLN + Task Prompt", FULL, flags=(False, True, True, True, True)),
+)
+# The experiments whose rows are probed with frozen encoders (``experiment.probe``) instead of fine-tuned.
+PROBES = ("probe", "probe_ablation")
+
 EXPERIMENTS: dict[str, tuple[Row, ...]] = {
     # Tabs. 3-8: no pre-training, single-frame 3D occupancy pre-training (OccNet-style), DriveWorld; and
     # DriveWorld with the planner fed the ego status (the AD-MLP critique: open-loop L2 is won from it).
@@ -156,15 +167,7 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("driveworld_ego", "+ DriveWorld, planner with ego status", FULL, flags=(False, True, True, True, True),
             finetune=("downstream.use_ego_status=true",), tag="ego"),
     ),
-    # Tab. 1, top to bottom.
-    "ablation": (
-        Row("scratch", "No pre-training", None),
-        Row("rssm", "RSSM", RSSM, flags=(True, False, False, False, False)),
-        Row("mssm_ssp", "MSSM: SSP", SSP, flags=(False, True, False, False, False)),
-        Row("mssm_ssp_dmb", "MSSM: SSP + DMB", SSP_DMB, flags=(False, True, True, False, False)),
-        Row("mssm_ssp_dmb_mln", "MSSM: SSP + DMB + MLN", SSP_DMB_MLN, flags=(False, True, True, True, False)),
-        Row("driveworld", "MSSM: SSP + DMB + MLN + Task Prompt", FULL, flags=(False, True, True, True, True)),
-    ),
+    "ablation": _ABLATION,
     # Tab. 2 (pre-train %, fine-tune %), plus 0 % / 75 % to read the "75 % matches 100 %" claim both ways, and 25 % so
     # that the pre-training data is an axis of three points (the report gives each row's scene counts).
     "scale": (
@@ -181,6 +184,12 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("scratch", "Random frozen encoder", None),
         Row("occ_single_frame", "3D occupancy (single frame)", OCC),
         Row("driveworld", "DriveWorld", FULL, flags=(False, True, True, True, True)),
+    ),
+    # Tab. 1's rows through the probe: each ablated pre-training's frozen features (the random and DriveWorld
+    # rows' probe runs are `probe`'s, shared in the same --out; the pre-trainings are `ablation`'s).
+    "probe_ablation": (
+        Row("scratch", "Random frozen encoder", None),
+        *(row for row in _ABLATION if row.pretraining is not None),
     ),
     # Temporal fine-tuning (BEVDet4D-style fusion of the previous observed frames' BEV with LSS; BEVFormer's temporal
     # self-attention with its encoder) against the single-frame baseline, from scratch: what the T observed frames

@@ -7,6 +7,8 @@
 * scale: paper Tab. 2 (pre-training %, fine-tuning %; detection and tracking) plus mapping and planning.
 * probe: the frozen-encoder probe (``experiment.probe``): main's summary table, then per task family whether
   pre-training beats the random encoder, and DriveWorld single-frame occupancy, by more than 2 std (``verdicts``).
+* probe_ablation: Tab. 1's rows through the probe: the ablation table, main's summary table, then per task family
+  whether each component beats the row above it, and the full model the random encoder (``ablation_verdicts``).
 * temporal: single-frame against temporal fine-tuning, on what the earlier frames can inform: box velocity (mAVE),
   detection, tracking, motion forecasting and planning.
 Every table also lists each pre-training run's occupancy scores (mIoU / IoU now and at the last imagined step).
@@ -16,11 +18,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 
 from driveworld.eval.downstream import TABLES
+from driveworld.experiment.plan import PROBES
 from driveworld.train.checkpoint import atomic_write, atomic_write_json
 
 # (metric, header, higher is better, scale)
@@ -288,6 +292,32 @@ def verdicts(result: dict) -> str:
             + "\n".join(lines))
 
 
+def ablation_verdicts(result: dict) -> str:
+    """Tab. 1's reading, per task family: does each component, added in the table's order, beat the row above it by
+    more than 2 std, and the full model the random (scratch) row? One line per metric with learning in some row."""
+    rows = result["rows"]
+    pairs = [(b, a) for a, b in pairwise(rows[1:])]  # (row, the row above it) among the pre-trained rows
+    if rows and rows[0]["name"] == "scratch" and len(rows) > 1:
+        pairs.append((rows[-1], rows[0]))
+    lines = []
+    for family, key in FAMILIES:
+        values = {r["name"]: seed_values(r, key) for r in rows}
+        if not any(v and any(x != 0 for x in v) for v in values.values()):
+            continue
+        higher, scale, parts = _HIGHER.get(key, True), _SCALE.get(key, 1), []
+        for a, b in pairs:
+            ok, gain, bar = separated(values[a["name"]], values[b["name"]], higher)
+            label = f"{a['label']} vs {b['label']}"
+            parts.append(f"{label}: too few seeds" if math.isnan(gain) else
+                         f"{label}: {'yes' if ok else 'no'} ({gain * scale:.{_digits(scale)}f} against 2 std = "
+                         f"{bar * scale:.{_digits(scale)}f})")
+        lines.append(f"- {family}, {_HEADER.get(key, key)}: " + "; ".join(parts))
+    if not lines:
+        return ""
+    return ("Does each row beat the row above it, and the full model the random encoder, by more than 2 std (the "
+            "larger row std; gain in the metric's good direction, in the table's units)?\n\n" + "\n".join(lines))
+
+
 def temporal_table(result: dict) -> str:
     header = ["Fine-tuning", *(_HEADER[k] for k in TEMPORAL)]
     return _table(header, [[r["label"], *(row_cell(r, k) for k in TEMPORAL)] for r in result["rows"]])
@@ -296,7 +326,7 @@ def temporal_table(result: dict) -> str:
 def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
-    heads = f"{b['probe_steps']} probe steps" if name == "probe" else f"{b['finetune_steps']} fine-tuning steps"
+    heads = f"{b['probe_steps']} probe steps" if name in PROBES else f"{b['finetune_steps']} fine-tuning steps"
     dry = " (DRY RUN)" if b.get("dry_run") else ""
     head = (f"# Experiment `{name}`{dry}, budget: `{b['model_preset']}` model preset, {b['pretrain_steps']} "
             f"pre-training and {heads}, fine-tuning seeds {seeds}\n\n"
@@ -310,6 +340,8 @@ def markdown(result: dict, command: str) -> str:
             + ("\n\n" + verdicts(result) if verdicts(result) else ""),
             "ablation": lambda: ablation_table(result), "scale": lambda: scale_table(result),
             "probe": lambda: summary_table(result) + ("\n\n" + verdicts(result) if verdicts(result) else ""),
+            "probe_ablation": lambda: ablation_table(result) + "\n\n" + summary_table(result)
+            + ("\n\n" + ablation_verdicts(result) if ablation_verdicts(result) else ""),
             "temporal": lambda: temporal_table(result)}[name]()
     pre = pretrain_table(result)
     if pre:

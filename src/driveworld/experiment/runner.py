@@ -30,6 +30,7 @@ from pathlib import Path
 from driveworld.config import ConfigError, RunConfig, apply_overrides, diff_keys, from_yaml, run_preset
 from driveworld.experiment.plan import (
     EXPERIMENTS,
+    PROBES,
     WORLD_SEEDS,
     Budget,
     Pretraining,
@@ -302,7 +303,7 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
     results = []
     for row in rows:
         init = None if row.pretraining is None else pre_runs[row.pretraining.name]
-        if name == "probe":
+        if name in PROBES:
             runs = ensure_probes(row, budget, ft_index, init, seeds, out, say, train)
         else:
             runs = [ensure_finetune(row, budget, ft_index, init, seed, out, say, train) for seed in seeds]
