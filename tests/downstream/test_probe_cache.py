@@ -67,3 +67,43 @@ def test_verdicts_are_in_the_tables_units():
                               row("driveworld", [0.46, 0.47, 0.465])]})
     assert "mapping, IoU-road %↑: DriveWorld vs scratch: yes (3.0 against 2 std = 1.0)" in text
     assert "DriveWorld vs single-frame occupancy: no (-8.1 against 2 std = 1.1)" in text
+
+
+class _Clips(torch.utils.data.Dataset):
+    """Single clips (batch dims dropped) of a stand-in batch, as ``ClipDataset`` returns them."""
+
+    def __init__(self, cfg, n: int) -> None:
+        self.clips = [{k: v[0] if isinstance(v, torch.Tensor) else v for k, v in
+                       make_downstream_batch(cfg, seed=i).items()} for i in range(n)]
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, i: int) -> dict:
+        return dict(self.clips[i])
+
+
+def test_the_cache_is_the_same_loaded_in_worker_processes_and_refuses_past_its_bound(debug_cfg):
+    import pytest
+
+    from driveworld.config import ConfigError
+    from driveworld.experiment.probe import cache_clips
+
+    torch.manual_seed(0)
+    model = build_downstream(debug_cfg, DownstreamConfig(tasks=("detection",)))
+    clips = _Clips(debug_cfg, 3)
+    inline, workers = cache_clips(model, clips), cache_clips(model, clips, num_workers=2)
+    assert len(inline) == len(workers) == 3
+    for i, (a, b) in enumerate(zip(inline, workers, strict=True)):  # in the dataset's order
+        torch.testing.assert_close(a[keys.BEV], frozen_bev(model, _batched(clips[i]))[0])
+        torch.testing.assert_close(b[keys.BEV], a[keys.BEV])
+        assert a[keys.IMAGES].numel() == 0 and torch.equal(b[keys.BOXES], clips[i][keys.BOXES])
+    mb = inline[0][keys.BEV].numel() * 4 / 2**20
+    with pytest.raises(ConfigError, match="would exceed .* MB after 2 of 3 clips"):
+        cache_clips(model, clips, limit_mb=1.5 * mb)
+
+
+def _batched(clip: dict) -> dict:
+    from driveworld.data.collate import collate_clips
+
+    return collate_clips([clip])

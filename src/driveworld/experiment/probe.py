@@ -88,14 +88,22 @@ def frozen_bev(model: DownstreamModel, batch: dict) -> torch.Tensor:
         model.train(was_training)
 
 
-def cache_clips(model: DownstreamModel, dataset: Dataset, limit_mb: float = CACHE_MB) -> list[dict]:
-    """Every clip of ``dataset`` with its frozen BEV (``keys.BEV``) in place of its images."""
+def _single(clips: list[dict]) -> dict:
+    return clips[0]
+
+
+def cache_clips(model: DownstreamModel, dataset: Dataset, limit_mb: float = CACHE_MB, num_workers: int = 0
+                ) -> list[dict]:
+    """Every clip of ``dataset``, in order, with its frozen BEV (``keys.BEV``) in place of its images; the clips
+    load in ``num_workers`` processes (``data.num_workers``) while the encoder runs."""
+    from torch.utils.data import DataLoader
+
     from driveworld.train.loop import to_device
 
     device = next(model.parameters()).device
+    loader = DataLoader(dataset, batch_size=1, shuffle=False, num_workers=num_workers, collate_fn=_single)
     clips, total = [], 0.0
-    for i in range(len(dataset)):
-        clip = dict(dataset[i])
+    for i, clip in enumerate(loader):
         bev = frozen_bev(model, to_device(collate_clips([clip]), device))[0].cpu()
         total += bev.numel() * bev.element_size() / 2**20
         if total > limit_mb:
@@ -128,8 +136,9 @@ def build_cache(cfg: RunConfig, init: str | Path | None) -> ProbeCache:
     train = downstream_dataset(cfg, "train")
     split, val = eval_split(lambda s: downstream_dataset(cfg, s), "val")
     frozen = {k: v.clone() for k, v in model.state_dict().items() if k.startswith(FROZEN)}
-    cache = ProbeCache(frozen, cache_clips(model, train), cache_clips(model, val), split,
-                       list(val.index.attribute_names))
+    workers = cfg.data.num_workers
+    cache = ProbeCache(frozen, cache_clips(model, train, num_workers=workers),
+                       cache_clips(model, val, num_workers=workers), split, list(val.index.attribute_names))
     log.info("probe cache: %d train and %d %s clips, %.0f MB", len(cache.train), len(cache.val), split,
              cache.megabytes)
     return cache
