@@ -75,8 +75,8 @@ GPU_EXTRA = (*VISIBLE, "data.num_workers=8")
 # 10 s (3.4 s set-up, 5.3 s rendering and physics, 8 plans of about 0.1 s on 16 threads).
 # main: 99 s worlds + 2 x (600 x 40 ms + 10 s) + 12 x (160 x 25 ms + 10 s) + 12 x 10 s drives + 10 s report
 #   = 99 + 68 + 168 + 120 + 10 = 465 s (7.8 min).
-# probe: 99 + 68 + 3 feature caches x 20 s (208 clips loaded at 0.07 s, encoded at about 5 ms) + 9 x (800 x 20 ms
-#   + 8 s) = 99 + 68 + 60 + 216 + 10 = 453 s.  scale: 99 + 68 + 15 x 14 s + 10 = 387 s.  temporal: 31 s (the
+# probe: 99 + 68 + 3 feature caches x 5 s (208 clips loaded at 0.07 s by 8 processes, encoded at about 5 ms, plus
+#   their start) + 9 x (800 x 20 ms + 8 s) = 99 + 68 + 15 + 216 + 10 = 408 s.  scale: 99 + 68 + 15 x 14 s + 10 = 387 s.  temporal: 31 s (the
 #   fine-tuning world alone) + 6 x 14 s + 10 = 125 s.  ablation: 99 + 5 x 34 s + 18 x 14 s + 10 = 531 s (8.9 min,
 #   over) alone, 300 s more after main in the same --out (the worlds, the DriveWorld pre-training and scratch's
 #   fine-tunings are shared).
