@@ -76,10 +76,10 @@ GPU_EXTRA = (*VISIBLE, "data.num_workers=8")
 # main: 99 s worlds + 2 x (600 x 40 ms + 10 s) + 12 x (160 x 25 ms + 10 s) + 12 x 10 s drives + 10 s report
 #   = 99 + 68 + 168 + 120 + 10 = 465 s (7.8 min).
 # probe: 99 + 68 + 3 feature caches x 5 s (208 clips loaded at 0.07 s by 8 processes, encoded at about 5 ms, plus
-#   their start) + 9 x (800 x 20 ms + 8 s) = 99 + 68 + 15 + 216 + 10 = 408 s.  scale: 99 + 68 + 15 x 14 s + 10 = 387 s.  temporal: 31 s (the
-#   fine-tuning world alone) + 6 x 14 s + 10 = 125 s.  ablation: 99 + 5 x 34 s + 18 x 14 s + 10 = 531 s (8.9 min,
-#   over) alone, 300 s more after main in the same --out (the worlds, the DriveWorld pre-training and scratch's
-#   fine-tunings are shared).
+#   their start) + 9 x (800 x 20 ms + 8 s) = 99 + 68 + 15 + 216 + 10 = 408 s.
+# scale: 99 + 68 + 15 x 14 s + 10 = 387 s.  temporal: 31 s (the fine-tuning world alone) + 6 x 14 s + 10 = 125 s.
+# ablation: 99 + 5 x 34 s + 18 x 14 s + 10 = 531 s (8.9 min, over) alone, 300 s more after main in the same --out
+#   (the worlds, the DriveWorld pre-training and scratch's fine-tunings are shared).
 # The probe's feature cache (probe.CACHE_MB) bounds the fine-tuning world: 4 frames x 64 x 100 x 100 fp32 = 10 MB a
 # clip, 13 clips a 20-keyframe scene, so 16 scenes (208 clips) take 2.1 GB and 32 would exceed 4 GB.
 PRE_GPU, FT_GPU, PROBE_GPU = 600, 160, 800
