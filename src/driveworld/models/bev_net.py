@@ -16,9 +16,10 @@ conv). The receptive field reaches about 30 cells in each direction, most of the
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torchvision.models.resnet import BasicBlock
+
+from driveworld.models.resize import bilinear_resize
 
 
 def _stage(in_channels: int, out_channels: int, blocks: int, stride: int) -> nn.Sequential:
@@ -61,6 +62,6 @@ class BEVResNet(nn.Module):
             feats.append(x)
         x = feats[-1]
         for i in reversed(range(len(self.fuse))):
-            up = F.interpolate(x, size=feats[i].shape[-2:], mode="bilinear", align_corners=False)
+            up = bilinear_resize(x, feats[i].shape[-2:])
             x = self.fuse[i](torch.cat([feats[i], up], dim=1))
         return x

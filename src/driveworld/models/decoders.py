@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from driveworld.models.resize import bilinear_resize
+
 
 class AdaIN(nn.Module):
     """x (B, C, Y, X), style (B, D) -> instance-normalised x scaled by (1 + gamma) and shifted by beta."""
@@ -59,11 +61,9 @@ class AdaINBEVGenerator(nn.Module):
         x = self.seed.expand(style.shape[0], -1, -1, -1)
         for i, (conv, norm) in enumerate(zip(self.convs, self.norms, strict=True)):
             if i:
-                x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+                x = bilinear_resize(x, (2 * x.shape[-2], 2 * x.shape[-1]))
             x = F.leaky_relu(norm(conv(x), style), 0.2)
-        if x.shape[-2:] != self.out_hw:
-            x = F.interpolate(x, size=self.out_hw, mode="bilinear", align_corners=False)
-        return self.out(x)
+        return self.out(bilinear_resize(x, self.out_hw))
 
 
 class OccupancyHead(nn.Module):
@@ -103,12 +103,8 @@ class OccupancyHead(nn.Module):
     def _to_grid(self, x: torch.Tensor) -> torch.Tensor:
         """(B, K, Z, h, w) at BEV resolution -> (B, K, X, Y, Z). The 1x1x1 outputs are linear in the voxel
         features, so upsampling them equals classifying upsampled features, at a fraction of the cost."""
-        b, k, z, h, w = x.shape
         x_size, y_size, _ = self.occ_size
-        if (h, w) != (y_size, x_size):
-            x = F.interpolate(x.flatten(1, 2), size=(y_size, x_size), mode="bilinear", align_corners=False)
-            x = x.view(b, k, z, y_size, x_size)
-        return x.permute(0, 1, 4, 3, 2)
+        return bilinear_resize(x, (y_size, x_size)).permute(0, 1, 4, 3, 2)
 
 
 class PolicyHead(nn.Module):

@@ -137,9 +137,15 @@ def occupancy_ce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor 
                  class_weights: tuple[float, ...] | None = None) -> torch.Tensor:
     """logits (B, F, K, X, Y, Z), target (B, F, X, Y, Z) class ids, mask (B, F, X, Y, Z) -> (F,) per frame."""
     weight = None if class_weights is None else logits.new_tensor(class_weights, dtype=torch.float32)
-    ce = F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(0, 1).long(), weight=weight,
+    shape = target.shape
+    logits, target = logits.flatten(0, 1).float(), target.flatten(0, 1).long()  # (N, K, X, Y, Z), (N, X, Y, Z)
+    # The CE runs over the voxel axes in the logits' memory order: the occupancy head's logits are (K, Z, Y, X) in
+    # memory, viewed as (K, X, Y, Z), and cross-entropy on that view would first copy it, and its gradient, whole.
+    order = sorted(range(2, logits.dim()), key=lambda d: -logits.stride(d))
+    ce = F.cross_entropy(logits.permute(0, 1, *order), target.permute(0, *(d - 1 for d in order)), weight=weight,
                          reduction="none")
-    return _frame_means(ce.view(target.shape), mask)
+    ce = ce.permute(0, *(1 + order.index(d) for d in range(2, logits.dim())))  # back to (N, X, Y, Z)
+    return _frame_means(ce.view(shape), mask)
 
 
 def action_l1(pred: torch.Tensor, target: torch.Tensor, scale: Sequence[float] | None = None) -> torch.Tensor:

@@ -14,6 +14,7 @@ from torch import nn
 
 from driveworld.keys import MAP_LAYERS
 from driveworld.models.heads.common import conv_block, dice_loss
+from driveworld.models.resize import bilinear_resize
 
 
 class MappingHead(nn.Module):
@@ -29,10 +30,7 @@ class MappingHead(nn.Module):
                                  nn.Conv2d(channels, len(MAP_LAYERS), 1))
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
-        logits = self.net(bev)
-        if logits.shape[-2:] != self.out_hw:
-            logits = F.interpolate(logits, size=self.out_hw, mode="bilinear", align_corners=False)
-        return logits
+        return bilinear_resize(self.net(bev), self.out_hw)
 
     def loss(self, logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         """logits (B, 4, Y, X), target (B, 4, Y, X) uint8 / bool masks -> {"bce", "dice"}."""
