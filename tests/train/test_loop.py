@@ -221,3 +221,18 @@ def test_read_metrics_of_a_run_directory_not_yet_created(tmp_path):
     assert read_metrics(out) == []
     (out / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2, "lo')
     assert read_metrics(out) == [{"step": 1}] == read_metrics(out / "metrics.jsonl")
+
+
+def test_a_run_resumed_with_more_steps_follows_the_longer_schedule(tmp_path, clips):
+    # The lr is a function of the step and the run's config: resumed with --steps 12, a 6-step run continues on
+    # the 12-step cosine (a restored scheduler state kept T_max of 6, past which torch's cosine climbs again).
+    long = debug_config("train.steps=12", "train.warmup_steps=2")
+    train(build_model(long), clips, default_collate, long, tmp_path / "straight")
+    short = debug_config("train.steps=6", "train.warmup_steps=2")
+    train(build_model(short), clips, default_collate, short, tmp_path / "b")
+    resumed = train(build_model(long), clips, default_collate, long, tmp_path / "b", resume=True)
+    assert resumed.status == "completed" and resumed.step == 12
+    lrs = {r["step"]: r["lr"] for r in read_metrics(tmp_path / "b")}
+    straight = {r["step"]: r["lr"] for r in read_metrics(tmp_path / "straight")}
+    assert [lrs[s] for s in range(7, 13)] == [straight[s] for s in range(7, 13)]
+    assert all(lrs[s + 1] < lrs[s] for s in range(7, 12))  # still decaying to the end

@@ -42,7 +42,7 @@ from driveworld.train.checkpoint import (
 from driveworld.train.distributed import DistEnv, any_across_ranks, barrier, mean_across_ranks, pick_device, wrap
 from driveworld.train.logging import RunLogger
 from driveworld.train.numerics import autocast_factory, resolve_amp
-from driveworld.train.optim import build_optimizer, build_scheduler
+from driveworld.train.optim import build_optimizer, build_scheduler, schedule_at
 from driveworld.train.sampler import SeededClips, ShardedBatchSampler
 from driveworld.train.schedule import resolve_steps
 from driveworld.train.step import train_step
@@ -169,7 +169,7 @@ def _check_steps(ckpt_path: Path, step: int, steps: int) -> None:
 
 
 def _restore(ckpt_path: Path, cfg: RunConfig, global_batch: int, model: nn.Module,
-             optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler) -> tuple[int, int]:
+             optimizer: torch.optim.Optimizer) -> tuple[int, int]:
     """Load a checkpoint into the run; returns (step, skipped steps so far). Every file is checked before use
     (``checkpoint.read_sidecar`` / ``check_weights`` / ``check_state``): a damaged one is a CheckpointError
     naming the file and the field, never a KeyError or a shape error from torch."""
@@ -179,7 +179,8 @@ def _restore(ckpt_path: Path, cfg: RunConfig, global_batch: int, model: nn.Modul
     state_file = state_path(ckpt.path)
     check_state(state_file, ckpt.state)
     model.load_state_dict(ckpt.weights)
-    for field, restore in (("optimizer", optimizer.load_state_dict), ("scheduler", scheduler.load_state_dict),
+    # The scheduler is not restored from its state but replayed to the step (``optim.schedule_at``, in ``train``).
+    for field, restore in (("optimizer", optimizer.load_state_dict),
                            ("rng", lambda s: rng.restore(s, getattr(model, "frame_generator", None)))):
         try:
             restore(ckpt.state[field])
@@ -216,8 +217,9 @@ def train(model: nn.Module, dataset: Dataset, collate_fn: Callable[[list[dict]],
     start, skipped_total = 0, 0
     latest = find_latest(ckpt_dir) if resume else None
     if latest is not None:
-        start, skipped_total = _restore(latest, cfg, global_batch, raw, optimizer, scheduler)
+        start, skipped_total = _restore(latest, cfg, global_batch, raw, optimizer)
         _check_steps(latest, start, t.steps)
+        scheduler = schedule_at(optimizer, t, start)
     model = wrap(raw, env)
     if t.compile:
         check_compile(cfg)

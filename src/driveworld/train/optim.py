@@ -9,6 +9,7 @@ the pre-trained ResNet (``paramwise_cfg=dict(custom_keys={'img_backbone': dict(l
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -63,3 +64,18 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> LRSch
         return decay
     warmup = LinearLR(optimizer, start_factor=cfg.warmup_start, end_factor=1.0, total_iters=cfg.warmup_steps)
     return SequentialLR(optimizer, [warmup, decay], milestones=[cfg.warmup_steps])
+
+
+def schedule_at(optimizer: torch.optim.Optimizer, cfg: TrainConfig, step: int) -> LRScheduler:
+    """``build_scheduler``'s schedule for ``cfg`` advanced to ``step``, for a resumed run (the optimizer's state
+    restored): the lr is a function of the step and of this run's config alone. So a run resumed with more
+    ``steps`` follows the longer schedule; a restored scheduler state would keep the old length, past which torch's
+    cosine rises again. With the steps unchanged the replay gives the uninterrupted run's lrs exactly."""
+    for group in optimizer.param_groups:  # as build_scheduler first found them
+        group["lr"] = group.get("initial_lr", group["lr"])
+    scheduler = build_scheduler(optimizer, cfg)
+    with warnings.catch_warnings():  # no optimizer step in this process yet: torch warns of the order, wrongly here
+        warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step")
+        for _ in range(step):
+            scheduler.step()
+    return scheduler
