@@ -17,6 +17,7 @@ def test_state_dict_keys_follow_torchvision(depth):
 
 @pytest.mark.parametrize("suffix", [".safetensors", ".pt"])
 def test_loads_torchvision_weights_and_reproduces_features(tmp_path, suffix):
+    torch.manual_seed(0)
     reference = torchvision.models.resnet18().eval()
     path = tmp_path / f"r18{suffix}"
     state = {k: v.contiguous() for k, v in reference.state_dict().items()}
@@ -33,7 +34,9 @@ def test_loads_torchvision_weights_and_reproduces_features(tmp_path, suffix):
             reference.maxpool(reference.relu(reference.bn1(reference.conv1(x))))))))
     assert [f.shape[1] for f in (c3, c4, c5)] == [128, 256, 512]
     assert ours.out_strides == [8, 16, 32]
-    torch.testing.assert_close(c5, ref)
+    # our activations run channels-last (another convolution kernel than torchvision's NCHW one), so float rounding
+    # differs by up to about 1e-5 over the 17 layers; a wrong weight mapping would be off by O(1)
+    torch.testing.assert_close(c5, ref, rtol=1e-4, atol=1e-4)
 
 
 def test_loading_rejects_a_mismatched_checkpoint(tmp_path):
