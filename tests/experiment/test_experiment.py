@@ -311,3 +311,43 @@ def test_probe_ablation_report_only_runs_nothing_and_writes_tab1s_layout(smoke_o
     md = (smoke_out / "probe_ablation.md").read_text()
     assert "| RSSM | SSP | DMB | MLN | Task Prompt | mAP↑ |" in md and f"{SMOKE.probe_steps} probe steps" in md
     assert "| Random frozen encoder |" in md
+
+
+def test_detection_fine_tunes_mains_initialisations_on_detection_alone_on_its_own_world(smoke_out, capsys):
+    pretrained = sorted(p.name for p in (smoke_out / "pretrain").iterdir())
+    assert main(["--threads", "1", "experiment", "detection", "--budget", "smoke", "--seeds", "1", "--out",
+                 str(smoke_out)]) == 0
+    assert "[experiment] pre-training" not in capsys.readouterr().out  # main's pre-trainings, shared
+    assert sorted(p.name for p in (smoke_out / "pretrain").iterdir()) == pretrained
+    world = json.loads((smoke_out / "worlds" / "detection" / "world.json").read_text())
+    sim = world["sim"]
+    assert sim[sim.index("--seed") + 1] == "900" and sim[sim.index("--scenes") + 1] == str(SMOKE.detection_scenes)
+    assert world["prepare"][world["prepare"].index("--occ") + 1] == "none"
+    result = json.loads((smoke_out / "detection.json").read_text())
+    assert [r["name"] for r in result["rows"]] == ["scratch", "occ_single_frame", "driveworld"]
+    assert result["sizes"]["evaluation"]["world"] == "detection" and result["budget"]["sized_for"] == "detection"
+    main_runs = {f["run"] for r in json.loads((smoke_out / "main.json").read_text())["rows"] for f in r["finetune"]}
+    for row in result["rows"]:
+        (f,) = row["finetune"]
+        assert "mAP" in f and "AP_car" in f and "IoU_drivable" not in f and "L2_avg" not in f, f
+        assert f["run"] not in main_runs and f["run"].endswith("_det_s0")
+        cfg = yaml.safe_load((Path(f["run"]) / "config.yaml").read_text())
+        assert cfg["downstream"]["tasks"] == ["detection"] and cfg["downstream"]["temporal"] is False
+        assert cfg["train"]["steps"] == SMOKE.detection_steps and "worlds/detection/" in cfg["data"]["root"]
+        if row["name"] != "scratch":
+            assert cfg["downstream"]["init"] == row["pretrain"]["run"]
+    md = (smoke_out / "detection.md").read_text()
+    assert f"{SMOKE.detection_steps} fine-tuning steps" in md and "| + DriveWorld |" in md
+    assert "mATE↓" in md and "car AP↑" in md and "IoU-road" not in md
+
+
+def test_detection_report_states_the_verdicts_on_detection_only():
+    result = _fake({"scratch": [0.080, 0.085, 0.090], "occ_single_frame": [0.09, 0.10, 0.11],
+                    "driveworld": [0.20, 0.21, 0.22]}, "detection")
+    md = report.markdown(result, "cmd")
+    (line,) = [x for x in md.splitlines() if x.startswith("- detection, mAP")]
+    assert "DriveWorld vs scratch: yes (0.125 against 2 std = 0.020)" in line
+    assert "single-frame occupancy vs scratch: no (0.015 against 2 std = 0.020)" in line
+    assert "DriveWorld vs single-frame occupancy: yes" in line
+    assert not [x for x in md.splitlines() if x.startswith("- mapping")]
+    assert "| Initialisation | pre-training cost | mAP↑ | NDS↑ | mATE↓ |" in md

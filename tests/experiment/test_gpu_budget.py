@@ -80,3 +80,31 @@ def test_the_dry_run_writes_a_marked_report_and_a_real_run_refuses_its_world(tmp
     real = resolve_run(runner.finetune_config(EXPERIMENTS["temporal"][0], resolve_budget("gpu"),
                                               world / "index.npz", "scratch", 0))
     assert real.train.steps != cfg["train"]["steps"]
+
+
+def test_detection_is_sized_from_the_detection_curve_at_visible_objects(tmp_path):
+    for name in ("cpu", "gpu"):
+        b = resolve_budget(name, experiment="detection")
+        assert (b.detection_scenes, b.finetune_steps, b.sized_for) == (128, 3000, "detection")
+        assert set(b.extra) >= VISIBLE
+        args = runner.world_args(b, "detection", tmp_path)
+        assert args[args.index("--scenes") + 1] == "128" and args[args.index("--seed") + 1] == "900"
+        row = EXPERIMENTS["detection"][2]
+        cfg = runner.pretrain_config(row.pretraining, b, tmp_path / "index.npz")
+        assert cfg.model.encoder.stride == 8 and (cfg.model.grid.nx, cfg.model.grid.ny) == (100, 100)
+        cfg = runner.finetune_config(row, b, tmp_path / "index.npz", "scratch", 0)
+        assert cfg.downstream.tasks == ("detection",) and not cfg.downstream.temporal and cfg.train.steps == 3000
+    # the cpu budget's detection pre-trains at VISIBLE, main at the cpu preset: other runs, other names; the gpu
+    # budget's main is already at VISIBLE, so its detection shares main's pre-training runs
+    cpu_main, cpu_det = resolve_budget("cpu", experiment="main"), resolve_budget("cpu", experiment="detection")
+    assert plan.pretrain_dir_name(plan.FULL, cpu_det) == plan.pretrain_dir_name(plan.FULL, cpu_main) + "_vis"
+    assert not set(cpu_main.extra) & VISIBLE and cpu_main.finetune_steps == 100
+    gpu_main, gpu_det = resolve_budget("gpu", experiment="main"), resolve_budget("gpu", experiment="detection")
+    assert plan.pretrain_dir_name(plan.FULL, gpu_det) == plan.pretrain_dir_name(plan.FULL, gpu_main)
+    # --finetune-steps sets detection's steps; sizing again keeps them, sizing for another experiment is refused
+    short = resolve_budget("cpu", finetune_steps=7, experiment="detection")
+    assert short.finetune_steps == 7 and plan.for_experiment("detection", short) == short
+    with pytest.raises(ConfigError, match="sized for experiment 'detection', not 'main'"):
+        plan.for_experiment("main", short)
+    dry = resolve_budget("gpu", dry=True, experiment="detection")
+    assert dry.dry_run and dry.finetune_steps == plan.DRY_RUN["detection_steps"] and dry.detection_scenes <= 3

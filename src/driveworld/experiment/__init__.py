@@ -1,11 +1,12 @@
-"""``driveworld experiment {main,ablation,scale,probe,probe_ablation,temporal}``: the paper's relative claims, on
-the embedded world.
+"""``driveworld experiment {main,ablation,scale,probe,probe_ablation,detection,temporal}``: the paper's relative
+claims, on the embedded world.
 
     driveworld experiment main --budget cpu --seeds 3 --out runs/exp        # Tabs. 3-8: scratch / 3D occ / DriveWorld
     driveworld experiment ablation --budget cpu --seeds 3 --out runs/exp    # Tab. 1
     driveworld experiment scale --budget cpu --seeds 3 --out runs/exp       # Tab. 2
     driveworld experiment probe --budget cpu --seeds 3 --out runs/exp       # main's rows, encoders frozen
     driveworld experiment probe_ablation --budget cpu --seeds 3 --out runs/exp   # Tab. 1's rows, encoders frozen
+    driveworld experiment detection --budget cpu --seeds 3 --out runs/exp   # main's rows on detection, 128 scenes
     driveworld experiment temporal --budget cpu --seeds 3 --out runs/exp    # temporal vs single-frame fine-tuning
     driveworld experiment ablation --budget cpu --pretrain-steps 200 --seeds 2 --out runs/exp   # a smaller budget
     driveworld experiment main --budget gpu --seeds 3 --out runs/exp_gpu    # one H100 + 16 cores, minutes
@@ -36,7 +37,7 @@ from driveworld.experiment.runner import ExperimentInterrupted, run_experiment
 def cmd_experiment(args: argparse.Namespace) -> int:
     try:
         budget = resolve_budget(args.budget, args.pretrain_steps, args.finetune_steps, args.probe_steps,
-                                dry=args.dry_run)
+                                dry=args.dry_run, experiment=args.name)
         result = run_experiment(args.name, budget, list(range(args.seeds)), args.out, report_only=args.report_only)
     except (ConfigError, DataError, FileExistsError) as err:
         print(f"driveworld experiment: error: {err}", file=sys.stderr)
@@ -65,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=int, default=3, help="fine-tuning seeds 0..N-1 per row")
     p.add_argument("--out", default="runs/experiment")
     p.add_argument("--pretrain-steps", type=int, default=None, help="override the budget's pre-training steps")
-    p.add_argument("--finetune-steps", type=int, default=None, help="override the budget's fine-tuning steps")
+    p.add_argument("--finetune-steps", type=int, default=None,
+                   help="override the budget's fine-tuning steps (detection: its detection steps)")
     p.add_argument("--probe-steps", type=int, default=None, help="override the budget's probe steps (probe)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the tables from the runs finished so far (counts seeds per cell)")

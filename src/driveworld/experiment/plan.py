@@ -3,7 +3,8 @@
 The paper's claims are relative (Sec. 4): 4D pre-training helps more than none and more than single-frame 3D
 occupancy pre-training (Tabs. 3-8, "+ OccNet" vs "+ DriveWorld"); the ablation of Tab. 1 (RSSM, then MSSM with
 SSP, + DMB, + MLN, + Task Prompt); and the data scales of Tab. 2 (pre-training 0 / 50 / 100 %, fine-tuning
-75 / 100 %). ``probe`` compares main's initialisations with their encoders frozen; ``temporal`` is ours:
+75 / 100 %). ``probe`` compares main's initialisations with their encoders frozen; ``detection`` compares them on
+3D detection alone where a detector generalises (more fine-tuning scenes and steps); ``temporal`` is ours:
 temporal fine-tuning against the single-frame baseline. Every row is a pre-training (or none) followed by the same
 fine-tuning recipe -- steps, data, seeds, evaluation -- so rows differ only in the initialisation of the encoder and
 the Task Prompt network (``temporal``: in the fine-tuning model).
@@ -45,6 +46,20 @@ class Budget:
     # `driveworld sim --workers`: processes generating the worlds' scenes (1: the command's default, not passed, so
     # the generation arguments a world.json records stay those of the budgets that predate it)
     workers: int = 1
+    # `detection` (``for_experiment``): main's initialisations fine-tuned on 3D detection alone (single frame), on a
+    # world of detection_scenes scenes of its own, for detection_steps. Sized from the detection data-size curve of
+    # docs/results.md: from scratch, val mAP rises with the distinct training scenes and then with steps, and passes
+    # 0.05 at 96 train scenes and 3000 steps, where the cpu budget's 6 train scenes and 100 steps memorise.
+    # detection_visible: its pre-training and fine-tuning runs add VISIBLE (where ``extra`` lacks it), and their
+    # pre-training runs are named `_vis`.
+    detection_scenes: int = 0
+    detection_steps: int = 0
+    detection_visible: bool = False
+    # appended to the pre-training runs' directory names (``pretrain_dir_name``): set by ``for_experiment`` where an
+    # experiment pre-trains with other overrides than the budget's
+    tag: str = ""
+    # the experiment ``for_experiment`` has sized this budget for ("": none yet)
+    sized_for: str = ""
     # a dry run (``dry_run``): the budget's code path at smoke sizes; its report says so and its numbers mean nothing
     dry_run: bool = False
 
@@ -82,31 +97,45 @@ GPU_EXTRA = (*VISIBLE, "data.num_workers=8")
 #   (the worlds, the DriveWorld pre-training and scratch's fine-tunings are shared).
 # The probe's feature cache (probe.CACHE_MB) bounds the fine-tuning world: 4 frames x 64 x 100 x 100 fp32 = 10 MB a
 # clip, 13 clips a 20-keyframe scene, so 16 scenes (208 clips) take 2.1 GB and 32 would exceed 4 GB.
-PRE_GPU, FT_GPU, PROBE_GPU = 600, 160, 800
+# detection: the 128-scene world in 8 x 19 s + 2 x 12 s + 13 s = 189 s, main's two pre-trainings (shared in the same
+#   --out) 68 s, 9 x (3000 x 10 ms + 10 s + 30 s to load and score 416 val clips) = 630 s: 887 s (14.8 min), over the
+#   8 minutes (819 s with main's pre-trainings already there); fewer steps would not conclude (1800 steps scored
+#   val mAP 0.05, 1200 steps 0.03; 3000 steps 0.08). A detection step (one frame through the encoder and the
+#   detection head) is 1,249 aten ops forward + backward and 109 GFLOP on a CPU at these settings (main's all-task
+#   temporal step 3,145 ops, counted the same way): 8.7 ms at 7 us an op, hence 10 ms.
+PRE_GPU, FT_GPU, PROBE_GPU, DET_GPU = 600, 160, 800, 3000
 
 BUDGETS: dict[str, Budget] = {
     # CI: checks the machinery only (a few minutes on 2 cores).
     "smoke": Budget("debug", "tiny", pretrain_scenes=2, finetune_scenes=3, pretrain_steps=3, finetune_steps=3,
                     eval_clips=2, keyframes=8, extra=("train.log_every=1",), drive_scenes=1, drive_horizon_s=1.0,
-                    probe_steps=4),
+                    probe_steps=4, detection_scenes=3, detection_steps=3),
     # 2 cores: the `cpu` model preset (0.7-1.5 s a step alone, 2-4 s beside other jobs), worlds of 12 + 8 `small`
     # scenes (20 keyframes each); main = 2 pre-trainings + 12 fine-tunings.
+    # detection: its 128-scene world (about 30 min), 2 pre-trainings at VISIBLE side by side (4 s a step on 1 thread
+    # each: 27 min) and 9 fine-tunings of 3000 steps two at a time (1.6 s a step, 80 min, + 5 min to score): about
+    # 8 h on 2 cores.
     "cpu": Budget("cpu", "small", pretrain_scenes=12, finetune_scenes=8, pretrain_steps=400, finetune_steps=100,
-                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=400),
+                  eval_clips=32, drive_scenes=2, drive_horizon_s=6.0, probe_steps=400, detection_scenes=128,
+                  detection_steps=3000, detection_visible=True),
     # One H100 + 16 cores, at most 8 minutes an experiment (main, scale, probe, temporal; see above for ablation),
     # on worlds 4x (pre-training) and 2x (fine-tuning) the cpu budget's; train.device stays auto (cuda).
     "gpu": Budget("cpu", "small", pretrain_scenes=48, finetune_scenes=16, pretrain_steps=PRE_GPU,
                   finetune_steps=FT_GPU, eval_clips=32, extra=GPU_EXTRA, drive_scenes=1,
-                  drive_horizon_s=4.0, probe_steps=PROBE_GPU, workers=16),
+                  drive_horizon_s=4.0, probe_steps=PROBE_GPU, workers=16, detection_scenes=128,
+                  detection_steps=DET_GPU),
 }
 
 # The dry run of a budget (``--dry-run``): CI sizes, so that a CPU runs its path in a minute or two. The `tiny` world
 # renders in half the time of a `small` one; the loader resizes its images to the model's image_size. 8 keyframes:
 # one clip of the cpu preset's T + L = 8 a scene; 3 fine-tuning scenes: one of them val.
 DRY_RUN = {"world_preset": "tiny", "pretrain_scenes": 2, "finetune_scenes": 3, "pretrain_steps": 1,
-           "finetune_steps": 1, "probe_steps": 2, "eval_clips": 1, "keyframes": 8, "workers": 1}
+           "finetune_steps": 1, "probe_steps": 2, "eval_clips": 1, "keyframes": 8, "workers": 1,
+           "detection_scenes": 3, "detection_steps": 1}
 
-WORLD_SEEDS = {"pretrain": 101, "finetune": 202}  # different seeds: different towns, traffic and routes
+# Different seeds: different towns, traffic and routes. The detection world's seed is that of the data-size curve in
+# docs/results.md (its 128-scene world: 96 train scenes, 32 val scenes in 11 towns no train scene visits).
+WORLD_SEEDS = {"pretrain": 101, "finetune": 202, "detection": 900}
 
 
 @dataclass(frozen=True)
@@ -144,6 +173,9 @@ SSP = Pretraining("mssm_ssp", model=("model.dmb=false", "model.mln=false", _NO_P
 SSP_DMB = Pretraining("mssm_ssp_dmb", model=("model.mln=false", _NO_PROMPT))
 SSP_DMB_MLN = Pretraining("mssm_ssp_dmb_mln", model=(_NO_PROMPT,))
 HALF = Pretraining("driveworld_half", fraction=0.5)
+# `detection`'s fine-tuning: the detection head alone on the last observed frame, the recipe of docs/results.md's
+# detection data-size curve
+_DETECTION = ("downstream.tasks=[detection]", "downstream.temporal=false")
 QUARTER = Pretraining("driveworld_quarter", fraction=0.25)
 
 _ABLATION = (  # Tab. 1, top to bottom
@@ -191,6 +223,15 @@ EXPERIMENTS: dict[str, tuple[Row, ...]] = {
         Row("scratch", "Random frozen encoder", None),
         *(row for row in _ABLATION if row.pretraining is not None),
     ),
+    # main's initialisations on 3D detection alone, where a detector from scratch generalises to unseen towns (the
+    # budget's detection_* sizes, ``for_experiment``): the detection column that main's small fine-tuning world
+    # cannot fill.
+    "detection": (
+        Row("scratch", "No pre-training", None, finetune=_DETECTION, tag="det"),
+        Row("occ_single_frame", "+ 3D occupancy (single frame)", OCC, finetune=_DETECTION, tag="det"),
+        Row("driveworld", "+ DriveWorld", FULL, flags=(False, True, True, True, True), finetune=_DETECTION,
+            tag="det"),
+    ),
     # Temporal fine-tuning (BEVDet4D-style fusion of the previous observed frames' BEV with LSS; BEVFormer's temporal
     # self-attention with its encoder) against the single-frame baseline, from scratch: what the T observed frames
     # buy box velocities (mAVE), motion forecasting and planning. No pre-training run, so no pre-training world.
@@ -212,13 +253,35 @@ def dry_run(b: Budget) -> Budget:
     return replace(b, **DRY_RUN, extra=extra, drive_scenes=min(b.drive_scenes, 1), drive_horizon_s=1.0, dry_run=True)
 
 
+def for_experiment(experiment: str, b: Budget) -> Budget:
+    """``b`` as experiment ``experiment`` runs it. ``detection`` fine-tunes for ``detection_steps`` (on its own world,
+    ``runner.FINETUNE_WORLD``) and, where ``detection_visible`` and ``extra`` lacks them, adds VISIBLE's overrides
+    to every run, its pre-trainings then named `_vis`; every other experiment runs ``b`` as it is. A budget already
+    sized for ``experiment`` is returned as it is, so step overrides made after sizing stay."""
+    if b.sized_for == experiment:
+        return b
+    if b.sized_for:
+        raise ConfigError(f"this budget is sized for experiment {b.sized_for!r}, not {experiment!r}")
+    b = replace(b, sized_for=experiment)
+    if experiment != "detection":
+        return b
+    if b.detection_scenes < 2 or b.detection_steps < 1:
+        raise ConfigError("experiment detection needs a budget with detection_scenes >= 2 and detection_steps >= 1")
+    b = replace(b, finetune_steps=b.detection_steps)
+    if b.detection_visible and not set(VISIBLE) <= set(b.extra):
+        b = replace(b, extra=(*VISIBLE, *b.extra), tag="vis")
+    return b
+
+
 def resolve_budget(name: str, pretrain_steps: int | None = None, finetune_steps: int | None = None,
-                   probe_steps: int | None = None, dry: bool = False) -> Budget:
-    """The named budget (``dry``: its dry run) with optional step overrides (a stated smaller budget for a long
-    table)."""
+                   probe_steps: int | None = None, dry: bool = False, experiment: str | None = None) -> Budget:
+    """The named budget (``dry``: its dry run), as ``experiment`` runs it (``for_experiment``), with optional step
+    overrides on top (a stated smaller budget for a long table; for ``detection``, ``finetune_steps`` are its
+    detection steps)."""
     if name not in BUDGETS:
         raise ConfigError(f"unknown budget {name!r}; choose from {sorted(BUDGETS)}")
     b = dry_run(BUDGETS[name]) if dry else BUDGETS[name]
+    b = for_experiment(experiment, b) if experiment is not None else b
     steps = {"pretrain_steps": pretrain_steps, "finetune_steps": finetune_steps, "probe_steps": probe_steps}
     for key, value in steps.items():
         if value is not None and value < 1:
@@ -227,7 +290,7 @@ def resolve_budget(name: str, pretrain_steps: int | None = None, finetune_steps:
 
 
 def pretrain_dir_name(p: Pretraining, budget: Budget) -> str:
-    return f"{p.name}_p{budget.pretrain_steps}"
+    return f"{p.name}_p{budget.pretrain_steps}{'_' + budget.tag if budget.tag else ''}"
 
 
 def probe_dir_name(row: Row, budget: Budget, seed: int) -> str:

@@ -9,6 +9,9 @@
   pre-training beats the random encoder, and DriveWorld single-frame occupancy, by more than 2 std (``verdicts``).
 * probe_ablation: Tab. 1's rows through the probe: the ablation table, main's summary table, then per task family
   whether each component beats the row above it, and the full model the random encoder (``ablation_verdicts``).
+* detection: main's initialisations fine-tuned on detection alone, on a world where a detector generalises: mAP, NDS,
+  the true-positive errors and the AP of each class, then whether pre-training beats scratch, and DriveWorld
+  single-frame occupancy, by more than 2 std (``verdicts``).
 * temporal: single-frame against temporal fine-tuning, on what the earlier frames can inform: box velocity (mAVE),
   detection, tracking, motion forecasting and planning.
 Every table also lists each pre-training run's occupancy scores (mIoU / IoU now and at the last imagined step).
@@ -23,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from driveworld.classes import NUSC_DETECTION_CLASSES
 from driveworld.eval.downstream import TABLES
 from driveworld.experiment.plan import PROBES
 from driveworld.train.checkpoint import atomic_write, atomic_write_json
@@ -36,9 +40,11 @@ SUMMARY = (("mAP", "mAP↑", True, 1), ("NDS", "NDS↑", True, 1), ("AMOTA", "AM
 ABLATION = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_lanes", "IoU_drivable")
 SCALE = ("mAP", "NDS", "AMOTA", "AMOTP", "IoU_drivable", "L2_avg")
 TEMPORAL = ("mAP", "NDS", "mAVE", "AMOTA", "minADE", "minFDE", "EPA", "L2_avg", "col_avg")
+DETECTION = ("mAP", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
 PLOTTED = ("mAP", "NDS", "AMOTA", "IoU_drivable", "minADE", "L2_avg")
 _SCALE = {key: scale for key, _, _, scale in SUMMARY}
-_HEADER = {key: header for key, header, _, _ in SUMMARY} | {"mAVE": "mAVE↓"}
+_HEADER = {key: header for key, header, _, _ in SUMMARY} | {f"mA{e}E": f"mA{e}E↓" for e in "TSOVA"} | {
+    f"AP_{c}": f"{c} AP↑" for c in NUSC_DETECTION_CLASSES}
 
 
 def seed_values(row: dict, key: str) -> list[float]:
@@ -323,6 +329,14 @@ def temporal_table(result: dict) -> str:
     return _table(header, [[r["label"], *(row_cell(r, k) for k in TEMPORAL)] for r in result["rows"]])
 
 
+def detection_table(result: dict) -> str:
+    """mAP, NDS, the true-positive errors, then the AP of every class that some row scored."""
+    classes = [f"AP_{c}" for c in NUSC_DETECTION_CLASSES if any(seed_values(r, f"AP_{c}") for r in result["rows"])]
+    keys = (*DETECTION, *classes)
+    header = ["Initialisation", "pre-training cost", *(_HEADER[k] for k in keys)]
+    return _table(header, [[r["label"], _pretrain_cost(r), *(row_cell(r, k) for k in keys)] for r in result["rows"]])
+
+
 def markdown(result: dict, command: str) -> str:
     b, name = result["budget"], result["experiment"]
     seeds = result["rows"][0]["seeds"] if result["rows"] else []
@@ -342,6 +356,8 @@ def markdown(result: dict, command: str) -> str:
             "probe": lambda: summary_table(result) + ("\n\n" + verdicts(result) if verdicts(result) else ""),
             "probe_ablation": lambda: ablation_table(result) + "\n\n" + summary_table(result)
             + ("\n\n" + ablation_verdicts(result) if ablation_verdicts(result) else ""),
+            "detection": lambda: detection_table(result)
+            + ("\n\n" + verdicts(result) if verdicts(result) else ""),
             "temporal": lambda: temporal_table(result)}[name]()
     pre = pretrain_table(result)
     if pre:

@@ -3,7 +3,7 @@
 Layout under ``--out`` (runs are named by what determines them, so main, ablation and scale share the worlds
 and every run they have in common, and a second invocation only runs what is missing)::
 
-    worlds/{pretrain,finetune}/     nuScenes-format roots + index.npz + world.json (written last: complete)
+    worlds/{pretrain,finetune,detection}/   nuScenes-format roots + index.npz + world.json (written last: complete)
     pretrain/<variant>_p<steps>/    a `driveworld pretrain` run directory (+ cost.json: wall time)
     probe/<init>_h<steps>_s<seed>/  a frozen-encoder probe run (``experiment.probe``), laid out as a fine-tuning run
     finetune/<init>_f<steps>_fr<fraction>_s<seed>/   a `driveworld finetune` run directory (eval.json)
@@ -36,6 +36,7 @@ from driveworld.experiment.plan import (
     Pretraining,
     Row,
     finetune_dir_name,
+    for_experiment,
     pretrain_dir_name,
     probe_dir_name,
 )
@@ -54,8 +55,13 @@ def _say(msg: str) -> None:
     print(msg, flush=True)
 
 
+# The world each experiment fine-tunes on and scores its rows on; "finetune" where not named.
+FINETUNE_WORLD = {"detection": "detection"}
+
+
 def world_args(budget: Budget, which: str, root: Path) -> list[str]:
-    scenes = budget.pretrain_scenes if which == "pretrain" else budget.finetune_scenes
+    scenes = {"pretrain": budget.pretrain_scenes, "finetune": budget.finetune_scenes,
+              "detection": budget.detection_scenes}[which]
     args = ["sim", "--preset", budget.world_preset, "--scenes", str(scenes), "--seed", str(WORLD_SEEDS[which]),
             "--out", str(root), "--overwrite", "--quiet"]
     if budget.keyframes is not None:
@@ -66,8 +72,8 @@ def world_args(budget: Budget, which: str, root: Path) -> list[str]:
 
 
 def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say, generate: bool = True) -> Path:
-    """The index of the ``which`` ("pretrain" / "finetune") world, generated unless a complete one with the
-    same generation arguments is there. Each step runs as its own ``driveworld`` process, as a user would run
+    """The index of the ``which`` ("pretrain" / "finetune" / "detection") world, generated unless a complete one
+    with the same generation arguments is there. Each step runs as its own ``driveworld`` process, as a user would run
     it (and so that the experiment package does not import the command line that dispatches to it)."""
     root = out / "worlds" / which
     args = world_args(budget, which, root)
@@ -81,7 +87,10 @@ def ensure_world(budget: Budget, which: str, out: Path, say: Say = _say, generat
         raise ConfigError(f"{root} holds no complete world yet: run the experiment without --report-only first")
     say(f"[experiment] generating the {which} world: driveworld {' '.join(args)}")
     start = time.monotonic()
-    prepare = ["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", "occ3d", "--out",
+    # fine-tuning reads no occupancy labels (``finetune.downstream_dataset``): the detection world, which no run
+    # pre-trains on, is indexed without them
+    occ = "none" if which == "detection" else "occ3d"
+    prepare = ["prepare", "--dataroot", str(root), "--version", "v1.0-trainval", "--occ", occ, "--out",
                str(root / "index.npz")]
     for argv in (args, prepare):
         if subprocess.run([sys.executable, "-m", "driveworld", *argv]).returncode != 0:
@@ -290,11 +299,12 @@ def run_experiment(name: str, budget: Budget, seeds: Sequence[int], out: str | P
     if not seeds:
         raise ConfigError("--seeds must be >= 1")
     out = Path(out)
+    budget = for_experiment(name, budget)
     rows = EXPERIMENTS[name]
     # an experiment whose rows all fine-tune from scratch (``temporal``) needs no pre-training world
     pretrains = any(row.pretraining is not None for row in rows)
     pre_index = ensure_world(budget, "pretrain", out, say, generate=train) if pretrains else None
-    ft_index = ensure_world(budget, "finetune", out, say, generate=train)
+    ft_index = ensure_world(budget, FINETUNE_WORLD.get(name, "finetune"), out, say, generate=train)
     pre_runs: dict[str, Path] = {}
     for row in rows:
         p = row.pretraining
