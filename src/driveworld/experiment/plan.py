@@ -173,10 +173,10 @@ SSP = Pretraining("mssm_ssp", model=("model.dmb=false", "model.mln=false", _NO_P
 SSP_DMB = Pretraining("mssm_ssp_dmb", model=("model.mln=false", _NO_PROMPT))
 SSP_DMB_MLN = Pretraining("mssm_ssp_dmb_mln", model=(_NO_PROMPT,))
 HALF = Pretraining("driveworld_half", fraction=0.5)
+QUARTER = Pretraining("driveworld_quarter", fraction=0.25)
 # `detection`'s fine-tuning: the detection head alone on the last observed frame, the recipe of docs/results.md's
 # detection data-size curve
 _DETECTION = ("downstream.tasks=[detection]", "downstream.temporal=false")
-QUARTER = Pretraining("driveworld_quarter", fraction=0.25)
 
 _ABLATION = (  # Tab. 1, top to bottom
     Row("scratch", "No pre-training", None),
