@@ -101,8 +101,8 @@ GPU_EXTRA = (*VISIBLE, "data.num_workers=8")
 #   --out) 68 s, 9 x (3000 x 10 ms + 10 s + 30 s to load and score 416 val clips) = 630 s: 887 s (14.8 min), over the
 #   8 minutes (819 s with main's pre-trainings already there); fewer steps would not conclude (1800 steps scored
 #   val mAP 0.05, 1200 steps 0.03; 3000 steps 0.08). A detection step (one frame through the encoder and the
-#   detection head) is 1,249 aten ops forward + backward and 109 GFLOP on a CPU at these settings (main's all-task
-#   temporal step 3,145 ops, counted the same way): 8.7 ms at 7 us an op, hence 10 ms.
+#   detection head) is 1,266 aten ops forward + backward and 109 GFLOP on a CPU at these settings (main's all-task
+#   temporal step 3,162 ops, counted the same way; scripts/count_finetune_ops.py): 8.9 ms at 7 us an op, hence 10 ms.
 PRE_GPU, FT_GPU, PROBE_GPU, DET_GPU = 600, 160, 800, 3000
 
 BUDGETS: dict[str, Budget] = {
